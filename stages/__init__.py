@@ -1,0 +1,1 @@
+"""tehor stages: one package per stage, shared math in ``stages.core``."""
