@@ -1,0 +1,1 @@
+"""Body models (Anny default, SMPL-X with user files) and the body-part vocabulary."""
