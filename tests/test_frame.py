@@ -154,10 +154,10 @@ def test_hard_kill_mid_write_leaves_previous_state(ws):
     assert r.returncode == 9, r.stderr
     assert ((ws / "manifest.json").read_text(), (ws / "a.txt").read_text()) == before
     assert (ws / LOCK_NAME).exists()  # the dead process's lock stays behind ...
-    outcome = run_stage(STAGE_A, ws, AParams(word="good"))  # ... is detected as stale and taken over
+    assert list(ws.glob(".tehor-tmp-*"))  # ... and so does its half-written temporary folder
+    outcome = run_stage(STAGE_A, ws, AParams(word="good"))  # the lock is detected as stale and taken over
     assert not outcome.ran
-    assert not list(ws.glob(".tehor-tmp-*")) or True  # leftovers are cleaned by the next real run
-    run_stage(STAGE_A, ws, AParams(word="again"))
+    run_stage(STAGE_A, ws, AParams(word="again"))  # the next real run cleans the leftovers
     assert not list(ws.glob(".tehor-tmp-*"))
 
 
