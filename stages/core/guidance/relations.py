@@ -1,0 +1,316 @@
+"""L_relation: differentiable geometric terms for the interaction relations parsed from P_holistic.
+
+Pure functions of tensors (no body model, no renderer), so the optimizer only has to gather the
+points.  Frames: any right-handed world frame in metres (the input camera frame in tehor); ``up``
+is the gravity-up unit vector in that frame (OpenCV camera, upright: ``(0, -1, 0)``).
+
+The body frame (:func:`body_frame`) is camera-independent: rows ``left, up, forward`` of the
+person (``forward = left x up``), origin at the pelvis.  The object is an oriented box
+(:class:`ObjectBox`: centre (3,), half extents (3,), rotation (3,3) whose columns are the box axes
+in world) — :func:`object_box` builds it from the canonical mesh bounds and the pose (R, t, s).
+
+Every term returns a scalar tensor >= 0, 0 when the relation holds; cosine terms are in [0, 2],
+distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a caption.json
+``relations`` entry) to its term; :func:`total_relation_loss` sums ``weight * confidence * term``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+Tensor = torch.Tensor
+EPS = 1e-8
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+@dataclass
+class ObjectBox:
+    """Oriented box: ``center`` (3,), ``half`` (3,) half extents, ``rotation`` (3,3) (columns = box axes)."""
+
+    center: Tensor
+    half: Tensor
+    rotation: Tensor = field(default_factory=lambda: torch.eye(3))
+
+    def top_height(self, up: Tensor) -> Tensor:
+        """Height of the box's highest point along ``up`` (3,) -> scalar."""
+        reach = (self.rotation.T @ up).abs() @ self.half  # support function of the box along up
+        return self.center @ up + reach
+
+    def bottom_height(self, up: Tensor) -> Tensor:
+        reach = (self.rotation.T @ up).abs() @ self.half
+        return self.center @ up - reach
+
+    def footprint_radius(self, up: Tensor) -> Tensor:
+        """Radius of the box's horizontal cross-section's inscribed circle (the smaller extent across ``up``)."""
+        axes_up = (self.rotation.T @ up).abs()  # (3,) how vertical each box axis is
+        horizontal = self.half * (1.0 - axes_up).clamp(min=0.0)
+        top2 = torch.topk(horizontal, 2).values
+        return top2.min()
+
+
+def object_box(canon_min: Tensor, canon_max: Tensor, R: Tensor, t: Tensor, s: Tensor | float) -> ObjectBox:
+    """World box of a canonical mesh with bounds ``canon_min/max`` (3,) under ``x = s R x_c + t``."""
+    c0 = 0.5 * (canon_min + canon_max)
+    return ObjectBox(center=s * (R @ c0) + t, half=0.5 * s * (canon_max - canon_min), rotation=R)
+
+
+def safe_norm(x: Tensor, dim: int = -1) -> Tensor:
+    """Euclidean norm with a finite gradient at 0 (``sqrt(|x|^2 + eps^2) - eps``)."""
+    return torch.sqrt((x * x).sum(dim) + EPS**2) - EPS
+
+
+def box_sdf(points: Tensor, box: ObjectBox) -> Tensor:
+    """Signed distance (N,) of ``points`` (N,3) to the box: < 0 inside (exact box SDF).
+
+    ``|max(q, 0)| + min(max_i q_i, 0)`` with ``q = |local| - half``; reference: the mesh signed
+    distance of trimesh in tests/test_relations.py.
+    """
+    local = (points - box.center) @ box.rotation  # (N,3) coordinates along the box axes
+    q = local.abs() - box.half
+    return safe_norm(q.clamp(min=0.0)) + q.max(dim=-1).values.clamp(max=0.0)
+
+
+def body_frame(pelvis: Tensor, left_hip: Tensor, right_hip: Tensor, neck: Tensor) -> tuple[Tensor, Tensor]:
+    """(origin (3,), R (3,3) with rows left, up, forward) of the person; ``forward = left x up``."""
+    up = F.normalize(neck - pelvis, dim=0, eps=EPS)
+    left = left_hip - right_hip
+    left = F.normalize(left - (left @ up) * up, dim=0, eps=EPS)
+    forward = torch.linalg.cross(left, up)
+    return pelvis, torch.stack([left, up, forward])
+
+
+def _band(d: Tensor, lo: float, hi: float) -> Tensor:
+    """Squared distance of ``d`` to the interval [lo, hi] (0 inside)."""
+    return F.relu(lo - d) ** 2 + F.relu(d - hi) ** 2
+
+
+def _reduce(values: Tensor, mode: str) -> Tensor:
+    """"any": the best subject part counts (soft-min); "all": the mean over subject parts."""
+    if values.numel() == 1:
+        return values.reshape(())
+    if mode == "any":
+        return values.min()
+    return values.mean()
+
+
+def _direction_loss(origin: Tensor, axis: Tensor, target: Tensor) -> Tensor:
+    """1 - cos(axis, target - origin) (scalar, in [0, 2])."""
+    return 1.0 - F.cosine_similarity(axis, target - origin, dim=-1, eps=EPS)
+
+
+# ----------------------------------------------------------------------------- per-relation terms
+def looking_at_loss(head: Tensor, head_forward: Tensor, target: Tensor) -> Tensor:
+    """Head forward axis (3,) toward the object centre: 1 - cos; 0 facing it, 1 at 90 degrees, 2 facing away."""
+    return _direction_loss(head, head_forward, target)
+
+
+def pointing_at_loss(shoulders: Tensor, fingertips: Tensor, target: Tensor, mode: str = "any") -> Tensor:
+    """Shoulder -> index-tip direction toward the object: ``shoulders``/``fingertips`` (S,3), 1 - cos per side."""
+    arm = fingertips - shoulders
+    per_side = 1.0 - F.cosine_similarity(arm, target.expand_as(shoulders) - shoulders, dim=-1, eps=EPS)
+    return _reduce(per_side, mode)
+
+
+def distance_band_loss(points: Tensor, box: ObjectBox, lo: float, hi: float, mode: str = "any") -> Tensor:
+    """Surface distance of ``points`` (S,3) to the object kept in [lo, hi] metres (squared violation)."""
+    return _reduce(_band(box_sdf(points, box), lo, hi), mode)
+
+
+REACH_BAND = (0.0, 0.15)  # hand within 15 cm of the surface: reaching / grabbing
+HOLD_BAND = (0.0, 0.03)  # touching
+CATCH_BAND = (0.02, 0.30)  # about to catch: close but not necessarily touching
+THROW_BAND = (0.0, 0.45)
+KICK_BAND = (0.0, 0.05)
+LEAN_BAND = (0.0, 0.04)
+
+
+def reaching_loss(hands: Tensor, box: ObjectBox, mode: str = "any") -> Tensor:
+    return distance_band_loss(hands, box, *REACH_BAND, mode=mode)
+
+
+def holding_loss(hands: Tensor, box: ObjectBox, mode: str = "any") -> Tensor:
+    return distance_band_loss(hands, box, *HOLD_BAND, mode=mode)
+
+
+def carrying_loss(hands: Tensor, box: ObjectBox, pelvis: Tensor, up: Tensor, mode: str = "all") -> Tensor:
+    """Holding, and the object off the ground: its centre no lower than 40 cm under the pelvis."""
+    low = F.relu((pelvis @ up - 0.4) - box.center @ up) ** 2
+    return holding_loss(hands, box, mode) + low
+
+
+def catching_loss(hands: Tensor, box: ObjectBox, frame_R: Tensor, origin: Tensor, mode: str = "all") -> Tensor:
+    """Hands near (not necessarily on) the object, and the object in front of the body."""
+    ahead = frame_R[2] @ (box.center - origin)
+    return distance_band_loss(hands, box, *CATCH_BAND, mode=mode) + F.relu(0.1 - ahead) ** 2
+
+
+def throwing_loss(hands: Tensor, box: ObjectBox, frame_R: Tensor, origin: Tensor, mode: str = "any") -> Tensor:
+    ahead = frame_R[2] @ (box.center - origin)
+    return distance_band_loss(hands, box, *THROW_BAND, mode=mode) + F.relu(0.0 - ahead) ** 2
+
+
+def kicking_loss(feet: Tensor, box: ObjectBox, mode: str = "any") -> Tensor:
+    return distance_band_loss(feet, box, *KICK_BAND, mode=mode)
+
+
+def _over_top(points: Tensor, box: ObjectBox, up: Tensor, lo: float, hi: float) -> Tensor:
+    """Points (S,3) at height [lo, hi] above the box top and within its footprint (per point)."""
+    h = points @ up - box.top_height(up)
+    horizontal = (points - box.center) - ((points - box.center) @ up)[:, None] * up
+    spread = safe_norm(horizontal)
+    return _band(h, lo, hi) + F.relu(spread - box.footprint_radius(up)) ** 2
+
+
+def sitting_on_loss(pelvis: Tensor, box: ObjectBox, up: Tensor) -> Tensor:
+    """Pelvis joint 0-20 cm above the object's top surface and over its footprint (hips on it)."""
+    return _over_top(pelvis[None], box, up, 0.0, 0.20).sum()
+
+
+def standing_on_loss(feet: Tensor, box: ObjectBox, up: Tensor, mode: str = "all") -> Tensor:
+    """Feet (S,3) 0-10 cm above the top surface and over the footprint."""
+    return _reduce(_over_top(feet, box, up, 0.0, 0.10), mode)
+
+
+def lying_on_loss(pelvis: Tensor, neck: Tensor, box: ObjectBox, up: Tensor) -> Tensor:
+    """Torso horizontal (pelvis->neck perpendicular to up) with pelvis and chest 0-25 cm above the top."""
+    torso = F.normalize(neck - pelvis, dim=0, eps=EPS)
+    chest = 0.5 * (pelvis + neck)
+    return (torso @ up) ** 2 + _over_top(torch.stack([pelvis, chest]), box, up, 0.0, 0.25).mean()
+
+
+def leaning_on_loss(points: Tensor, box: ObjectBox, mode: str = "any") -> Tensor:
+    """The leaning part(s) (S,3) touching the object."""
+    return distance_band_loss(points, box, *LEAN_BAND, mode=mode)
+
+
+def riding_loss(pelvis: Tensor, knees: Tensor, box: ObjectBox, up: Tensor) -> Tensor:
+    """Sitting on it, knees (2,3) within 20 cm of its surface (astride)."""
+    return sitting_on_loss(pelvis, box, up) + distance_band_loss(knees, box, 0.0, 0.20, mode="all")
+
+
+def spatial_loss(relation: str, origin: Tensor, frame_R: Tensor, box: ObjectBox, inverse: bool = False,
+                 margin: float = 0.1, near: float = 1.0) -> Tensor:
+    """Person ``relation`` object in the body frame (``inverse``: object ``relation`` person).
+
+    next to: the object mostly sideways (|lateral| >= |forward|) and within ``near`` metres;
+    in front of / behind: the object behind / in front of the body by ``margin`` plus its extent;
+    above / below: the body's pelvis above / under the object's top / bottom.
+    """
+    offset = frame_R @ (box.center - origin)  # (3,) object centre in (left, up, forward)
+    size = torch.linalg.vector_norm(box.half)
+    if relation == "next to":
+        horizontal = safe_norm(offset[[0, 2]])
+        return F.relu(offset[2].abs() - offset[0].abs()) ** 2 + F.relu(horizontal - near - size) ** 2
+    if relation in ("in front of", "behind"):
+        person_in_front = (relation == "in front of") != inverse  # object is behind the person
+        ahead = offset[2]
+        return F.relu(ahead + margin) ** 2 if person_in_front else F.relu(margin - ahead) ** 2
+    if relation in ("above", "below"):
+        up = frame_R[1]
+        person_above = (relation == "above") != inverse
+        if person_above:
+            return F.relu(box.top_height(up) + margin - origin @ up) ** 2
+        return F.relu(origin @ up - box.bottom_height(up) + margin) ** 2
+    raise ValueError(f"not a spatial relation: {relation!r}")
+
+
+# ----------------------------------------------------------------------------- dispatch
+@dataclass
+class RelationGeometry:
+    """What the terms need, gathered by the optimizer (world frame, metres).
+
+    ``joints``: name -> (3,) for head, neck, pelvis, left_hip, right_hip, left_shoulder,
+    right_shoulder, left_hand, right_hand, left_index_tip, right_index_tip, left_foot, right_foot,
+    left_knee, right_knee.  ``head_forward`` (3,) the head's facing direction.  ``up`` (3,) gravity
+    up.  ``part_points``: optional vocabulary part -> (P,3) surface points (mean used) for subjects
+    that have no joint (back, chest, forearms).
+    """
+
+    joints: dict[str, Tensor]
+    head_forward: Tensor
+    box: ObjectBox
+    up: Tensor
+    part_points: dict[str, Tensor] = field(default_factory=dict)
+
+    def frame(self) -> tuple[Tensor, Tensor]:
+        j = self.joints
+        return body_frame(j["pelvis"], j["left_hip"], j["right_hip"], j["neck"])
+
+    def part(self, name: str) -> Tensor:
+        """A (3,) point for a vocabulary part name ("right hand", "back", ...)."""
+        if name in self.part_points:
+            return self.part_points[name].reshape(-1, 3).mean(0)
+        key = name.replace(" ", "_")
+        if key in self.joints:
+            return self.joints[key]
+        fallback = {"hips": "pelvis", "back": "neck", "chest": "neck"}
+        if name in fallback:
+            j = self.joints
+            return 0.5 * (j["pelvis"] + j["neck"]) if name in ("back", "chest") else j["pelvis"]
+        side = name.split(" ")[0]
+        if name.endswith(("forearm", "upper arm")) and f"{side}_hand" in self.joints:
+            return 0.5 * (self.joints[f"{side}_hand"] + self.joints[f"{side}_shoulder"])
+        if name.endswith(("thigh", "lower leg")) and f"{side}_knee" in self.joints:
+            return self.joints[f"{side}_knee"]
+        raise KeyError(f"relation geometry has no point for {name!r}")
+
+    def parts(self, names: list[str]) -> Tensor:
+        return torch.stack([self.part(n) for n in names])
+
+
+def relation_loss(relation: dict, geom: RelationGeometry) -> Tensor:
+    """The term for one parsed relation (a caption.json ``relations`` entry: relation, subject, mode, inverse)."""
+    name = relation["relation"]
+    subject = list(relation.get("subject") or [])
+    mode = relation.get("mode", "all")
+    j, box, up = geom.joints, geom.box, geom.up
+    if name == "looking at":
+        return looking_at_loss(j["head"], geom.head_forward, box.center)
+    if name == "pointing at":
+        sides = [s.split(" ")[0] for s in subject if s.endswith("hand")] or ["left", "right"]
+        shoulders = torch.stack([j[f"{s}_shoulder"] for s in sides])
+        tips = torch.stack([j.get(f"{s}_index_tip", j[f"{s}_hand"]) for s in sides])
+        return pointing_at_loss(shoulders, tips, box.center, mode)
+    if name in ("reaching toward", "holding", "kicking", "leaning on", "standing on"):
+        pts = geom.parts(subject)
+        if name == "reaching toward":
+            return reaching_loss(pts, box, mode)
+        if name == "holding":
+            return holding_loss(pts, box, mode)
+        if name == "kicking":
+            return kicking_loss(pts, box, mode)
+        if name == "leaning on":
+            return leaning_on_loss(pts, box, mode)
+        return standing_on_loss(pts, box, up, mode)
+    if name in ("carrying", "catching", "throwing"):
+        pts = geom.parts(subject)
+        if name == "carrying":
+            return carrying_loss(pts, box, j["pelvis"], up, mode)
+        origin, R = geom.frame()
+        if name == "catching":
+            return catching_loss(pts, box, R, origin, mode)
+        return throwing_loss(pts, box, R, origin, mode)
+    if name == "sitting on":
+        return sitting_on_loss(j["pelvis"], box, up)
+    if name == "lying on":
+        return lying_on_loss(j["pelvis"], j["neck"], box, up)
+    if name == "riding":
+        return riding_loss(j["pelvis"], torch.stack([j["left_knee"], j["right_knee"]]), box, up)
+    if name in ("next to", "in front of", "behind", "above", "below"):
+        origin, R = geom.frame()
+        return spatial_loss(name, origin, R, box, inverse=bool(relation.get("inverse", False)))
+    raise ValueError(f"unknown relation {name!r}")
+
+
+def total_relation_loss(relations: list[dict], geom: RelationGeometry) -> tuple[Tensor, dict[str, Tensor]]:
+    """``sum_r weight_r * confidence_r * L_r`` and the unweighted term per relation name (for logging)."""
+    total = geom.up.new_zeros(())
+    terms: dict[str, Tensor] = {}
+    for rel in relations:
+        term = relation_loss(rel, geom)
+        terms[rel["relation"]] = term
+        total = total + float(rel.get("weight", 1.0)) * float(rel.get("confidence", 1.0)) * term
+    return total, terms
