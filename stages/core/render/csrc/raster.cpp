@@ -1,0 +1,246 @@
+// Tiled front-to-back Gaussian splat compositing on the CPU (OpenMP over 16x16 tiles),
+// forward and hand-written backward.  Plain C ABI (called through ctypes on contiguous
+// float32 buffers), no torch headers, so it builds in a couple of seconds.
+//
+// Semantics match stages/core/render/raster_torch.py exactly:
+//   alpha = min(0.99, o * exp(power)), power = -0.5 (a dx^2 + c dy^2) - b dx dy, d = mean - pixel,
+//   pixel centre (j + 0.5, i + 0.5); skipped when power > 0 or alpha < 1/255; a pixel stops at the
+//   first splat that would take its transmittance below 1e-4 (that splat is not composited).
+// Outputs: feat[p, c] = sum_i f_ic alpha_i T_i, T[p] final transmittance, ncon[p] = 1 + position
+// (in the tile list) of the last composited splat.
+//
+// Backward walks each tile's list back to front, recovering T before splat i as T / (1 - alpha_i)
+// from the final T (as 3DGS's CUDA backward does) and keeping S_c = sum over splats behind of
+// f_c alpha T, so  dL/dalpha_i = sum_c g_c (f_ic T_i - S_c / (1 - alpha_i)) - gT T_final / (1 - alpha_i).
+// Per-splat gradients of one (tile, splat) pair are summed locally and added with atomics.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace {
+
+constexpr int TILE = 16;
+constexpr float ALPHA_MIN = 1.0f / 255.0f;
+constexpr float ALPHA_MAX = 0.99f;
+constexpr float T_MIN = 1e-4f;
+
+inline void set_threads(int n) {
+#ifdef _OPENMP
+  if (n > 0) omp_set_num_threads(n);
+#else
+  (void)n;
+#endif
+}
+
+inline void atomic_add(float* p, float v) {
+#pragma omp atomic
+  *p += v;
+}
+
+struct Tile {
+  int x0, y0, x1, y1;  // pixel bounds, half-open
+};
+
+inline Tile tile_bounds(int t, int tiles_x, int W, int H) {
+  int tx = t % tiles_x, ty = t / tiles_x;
+  return {tx * TILE, ty * TILE, std::min((tx + 1) * TILE, W), std::min((ty + 1) * TILE, H)};
+}
+
+}  // namespace
+
+extern "C" {
+
+// rects (M, 4) int32 inclusive pixel boxes [x0, y0, x1, y1] (already clamped to the image).
+// offsets (n_tiles + 1) int64 out.  Returns the number of (tile, splat) pairs.
+int64_t tehor_count_tiles(int M, const int32_t* rects, int W, int H, int64_t* offsets) {
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  const int n_tiles = tiles_x * tiles_y;
+  std::memset(offsets, 0, sizeof(int64_t) * (n_tiles + 1));
+  for (int m = 0; m < M; ++m) {
+    const int32_t* r = rects + 4 * m;
+    for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
+      for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) offsets[ty * tiles_x + tx + 1] += 1;
+  }
+  for (int t = 0; t < n_tiles; ++t) offsets[t + 1] += offsets[t];
+  return offsets[n_tiles];
+}
+
+// Fill per-tile splat lists in the given depth order (order (M,) int64: front to back).
+void tehor_fill_tiles(int M, const int32_t* rects, const int64_t* order, int W, int H, const int64_t* offsets,
+                      int32_t* lists) {
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  std::vector<int64_t> cursor(offsets, offsets + tiles_x * tiles_y);
+  for (int k = 0; k < M; ++k) {
+    const int m = (int)order[k];
+    const int32_t* r = rects + 4 * m;
+    for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
+      for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) lists[cursor[ty * tiles_x + tx]++] = m;
+  }
+}
+
+void tehor_forward(int W, int H, int C, const float* means2d, const float* conics, const float* opac,
+                   const float* feats, const int32_t* rects, const int64_t* offsets, const int32_t* lists,
+                   float* out_feat, float* out_T, int32_t* out_ncon, int nthreads) {
+  set_threads(nthreads);
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  const int n_tiles = tiles_x * tiles_y;
+#pragma omp parallel
+  {
+    std::vector<float> T(TILE * TILE), acc((size_t)TILE * TILE * C);
+    std::vector<int32_t> ncon(TILE * TILE);
+    std::vector<uint8_t> done(TILE * TILE);
+#pragma omp for schedule(dynamic, 1)
+    for (int t = 0; t < n_tiles; ++t) {
+      const Tile tb = tile_bounds(t, tiles_x, W, H);
+      const int tw = tb.x1 - tb.x0, n_pix = tw * (tb.y1 - tb.y0);
+      std::fill(T.begin(), T.end(), 1.0f);
+      std::fill(acc.begin(), acc.end(), 0.0f);
+      std::fill(ncon.begin(), ncon.end(), 0);
+      std::fill(done.begin(), done.end(), 0);
+      int n_done = 0;
+      const int64_t begin = offsets[t], end = offsets[t + 1];
+      for (int64_t k = begin; k < end && n_done < n_pix; ++k) {
+        const int m = lists[k];
+        const int32_t* r = rects + 4 * m;
+        const int xa = std::max<int>(r[0], tb.x0), xb = std::min<int>(r[2] + 1, tb.x1);
+        const int ya = std::max<int>(r[1], tb.y0), yb = std::min<int>(r[3] + 1, tb.y1);
+        const float mx = means2d[2 * m], my = means2d[2 * m + 1];
+        const float ca = conics[3 * m], cb = conics[3 * m + 1], cc = conics[3 * m + 2];
+        const float o = opac[m];
+        const float* f = feats + (size_t)m * C;
+        for (int y = ya; y < yb; ++y) {
+          const float dy = my - ((float)y + 0.5f);
+          for (int x = xa; x < xb; ++x) {
+            const int p = (y - tb.y0) * tw + (x - tb.x0);
+            if (done[p]) continue;
+            const float dx = mx - ((float)x + 0.5f);
+            const float power = -0.5f * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+            if (power > 0.0f) continue;
+            const float alpha = std::min(ALPHA_MAX, o * std::exp(power));
+            if (alpha < ALPHA_MIN) continue;
+            const float test_T = T[p] * (1.0f - alpha);
+            if (test_T < T_MIN) {
+              done[p] = 1;
+              ++n_done;
+              continue;
+            }
+            const float w = alpha * T[p];
+            float* a = acc.data() + (size_t)p * C;
+            for (int c = 0; c < C; ++c) a[c] += f[c] * w;
+            T[p] = test_T;
+            ncon[p] = (int32_t)(k - begin + 1);
+          }
+        }
+      }
+      for (int y = tb.y0; y < tb.y1; ++y)
+        for (int x = tb.x0; x < tb.x1; ++x) {
+          const int p = (y - tb.y0) * tw + (x - tb.x0);
+          const int64_t q = (int64_t)y * W + x;
+          out_T[q] = T[p];
+          out_ncon[q] = ncon[p];
+          std::memcpy(out_feat + q * C, acc.data() + (size_t)p * C, sizeof(float) * C);
+        }
+    }
+  }
+}
+
+// grad_feat (H*W, C), grad_T (H*W) in; gradient buffers (zeroed by the caller) out.
+void tehor_backward(int W, int H, int C, const float* means2d, const float* conics, const float* opac,
+                    const float* feats, const int32_t* rects, const int64_t* offsets, const int32_t* lists,
+                    const float* final_T, const int32_t* ncon_img, const float* grad_feat, const float* grad_T,
+                    float* g_means2d, float* g_conics, float* g_opac, float* g_feats, int nthreads) {
+  set_threads(nthreads);
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  const int n_tiles = tiles_x * tiles_y;
+#pragma omp parallel
+  {
+    std::vector<float> T(TILE * TILE), Tf(TILE * TILE), gT(TILE * TILE);
+    std::vector<float> S((size_t)TILE * TILE * C), G((size_t)TILE * TILE * C), gf(C);
+    std::vector<int32_t> ncon(TILE * TILE);
+#pragma omp for schedule(dynamic, 1)
+    for (int t = 0; t < n_tiles; ++t) {
+      const Tile tb = tile_bounds(t, tiles_x, W, H);
+      const int tw = tb.x1 - tb.x0;
+      int max_n = 0;
+      for (int y = tb.y0; y < tb.y1; ++y)
+        for (int x = tb.x0; x < tb.x1; ++x) {
+          const int p = (y - tb.y0) * tw + (x - tb.x0);
+          const int64_t q = (int64_t)y * W + x;
+          T[p] = Tf[p] = final_T[q];
+          gT[p] = grad_T[q];
+          ncon[p] = ncon_img[q];
+          max_n = std::max(max_n, ncon[p]);
+          std::memcpy(G.data() + (size_t)p * C, grad_feat + q * C, sizeof(float) * C);
+          std::fill(S.begin() + (size_t)p * C, S.begin() + (size_t)(p + 1) * C, 0.0f);
+        }
+      const int64_t begin = offsets[t];
+      for (int64_t k = begin + max_n - 1; k >= begin; --k) {
+        const int rank = (int)(k - begin);
+        const int m = lists[k];
+        const int32_t* r = rects + 4 * m;
+        const int xa = std::max<int>(r[0], tb.x0), xb = std::min<int>(r[2] + 1, tb.x1);
+        const int ya = std::max<int>(r[1], tb.y0), yb = std::min<int>(r[3] + 1, tb.y1);
+        const float mx = means2d[2 * m], my = means2d[2 * m + 1];
+        const float ca = conics[3 * m], cb = conics[3 * m + 1], cc = conics[3 * m + 2];
+        const float o = opac[m];
+        const float* f = feats + (size_t)m * C;
+        float gmx = 0, gmy = 0, gca = 0, gcb = 0, gcc = 0, go = 0;
+        std::fill(gf.begin(), gf.end(), 0.0f);
+        bool touched = false;
+        for (int y = ya; y < yb; ++y) {
+          const float dy = my - ((float)y + 0.5f);
+          for (int x = xa; x < xb; ++x) {
+            const int p = (y - tb.y0) * tw + (x - tb.x0);
+            if (rank >= ncon[p]) continue;
+            const float dx = mx - ((float)x + 0.5f);
+            const float power = -0.5f * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+            if (power > 0.0f) continue;
+            const float gauss = std::exp(power);
+            const float raw = o * gauss;
+            const float alpha = std::min(ALPHA_MAX, raw);
+            if (alpha < ALPHA_MIN) continue;
+            touched = true;
+            const float one_m = 1.0f - alpha;
+            const float Tb = T[p] / one_m;  // transmittance before this splat
+            const float w = alpha * Tb;
+            const float* g = G.data() + (size_t)p * C;
+            float* s = S.data() + (size_t)p * C;
+            float dalpha = -gT[p] * Tf[p] / one_m;
+            for (int c = 0; c < C; ++c) {
+              gf[c] += w * g[c];
+              dalpha += g[c] * (f[c] * Tb - s[c] / one_m);
+              s[c] += f[c] * w;
+            }
+            T[p] = Tb;
+            if (raw < ALPHA_MAX) {  // alpha was not clamped
+              go += gauss * dalpha;
+              const float dpower = raw * dalpha;
+              gmx += dpower * -(ca * dx + cb * dy);
+              gmy += dpower * -(cb * dx + cc * dy);
+              gca += dpower * -0.5f * dx * dx;
+              gcb += dpower * -dx * dy;
+              gcc += dpower * -0.5f * dy * dy;
+            }
+          }
+        }
+        if (!touched) continue;
+        atomic_add(g_means2d + 2 * m, gmx);
+        atomic_add(g_means2d + 2 * m + 1, gmy);
+        atomic_add(g_conics + 3 * m, gca);
+        atomic_add(g_conics + 3 * m + 1, gcb);
+        atomic_add(g_conics + 3 * m + 2, gcc);
+        atomic_add(g_opac + m, go);
+        for (int c = 0; c < C; ++c) atomic_add(g_feats + (size_t)m * C + c, gf[c]);
+      }
+    }
+  }
+}
+
+}  // extern "C"

@@ -1,0 +1,114 @@
+"""The compiled ``cpu`` backend against the ``torch`` reference backend (forward and every gradient)."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from stages.core.gaussians import Gaussians
+from stages.core.render import render, resolve_backend
+from stages.core.render.raster_cpu import cpu_extension_available
+from stages.core.render.scenes import grads, intrinsics, random_scene, rel_err, requires_grad
+
+pytestmark = pytest.mark.skipif(not cpu_extension_available(), reason="C++ compiler with OpenMP not available")
+EYE = torch.eye(4)
+
+
+def _render_both(g, W, H, n_groups=2, **kw):
+    K = intrinsics(W, H, dtype=torch.float32)
+    groups = torch.arange(len(g)) % max(n_groups, 1)
+    gen = torch.Generator().manual_seed(0)
+    wr, wa, wg = torch.rand(H, W, 3, generator=gen), torch.rand(H, W, generator=gen), torch.rand(n_groups, H, W, generator=gen)
+    res = {}
+    for be in ("torch", "cpu"):
+        ga = requires_grad(g)
+        out = render(ga, EYE, K, W, H, background=torch.tensor([0.1, 0.2, 0.3]), groups=groups, n_groups=n_groups,
+                     backend=be, **kw)
+        loss = (out.rgb * wr).sum() + (out.alpha * wa).sum() + 0.1 * (out.depth * out.alpha * wa).sum()
+        (loss + (out.group_alpha * wg).sum()).backward()
+        res[be] = (out, grads(ga))
+    return res["torch"], res["cpu"]
+
+
+def _assert_same(ref, fast, grad_tol=1e-4):
+    (a, ga), (b, gb) = ref, fast
+    assert b.backend == "cpu" and a.backend == "torch"
+    for k in ("rgb", "alpha", "group_alpha"):
+        assert (getattr(a, k) - getattr(b, k)).abs().max() < 1e-5, k
+    assert ((a.depth - b.depth).abs() / a.depth.clamp_min(1.0)).max() < 2e-5  # depth/alpha: float32 relative
+    for k in ga:
+        assert rel_err(gb[k], ga[k]) < grad_tol, k
+
+
+@pytest.mark.parametrize("mip_2d", [True, False])
+def test_cpu_matches_torch_small(mip_2d):
+    g = random_scene(300, seed=1, dtype=torch.float32, log_scale=math.log(0.04), spread=1.0)
+    ref, fast = _render_both(g, 45, 37, mip_2d=mip_2d)  # non-square, partial tiles
+    assert ref[0].alpha.max() > 0.5
+    _assert_same(ref, fast)
+
+
+def test_cpu_matches_torch_5k_with_early_termination():
+    g = random_scene(5000, seed=2, dtype=torch.float32, log_scale=math.log(0.02), spread=1.0, opacity=0.9)
+    ref, fast = _render_both(g, 96, 80)
+    assert (ref[0].alpha > 0.999).sum() > 100
+    _assert_same(ref, fast)
+
+
+@pytest.mark.slow
+def test_cpu_matches_torch_60k():
+    g = random_scene(60000, seed=3, dtype=torch.float32, log_scale=math.log(0.01), spread=1.0, opacity=0.8)
+    g.log_scales = g.log_scales * 0 + math.log(0.01) + 0.2 * torch.randn(60000, 3, generator=torch.Generator().manual_seed(0))
+    ref, fast = _render_both(g, 256, 256)
+    _assert_same(ref, fast)
+
+
+def test_cpu_edge_cases():
+    # 1x1 image, empty input, all behind the camera, degenerate scales
+    g = random_scene(50, seed=4, dtype=torch.float32, log_scale=math.log(0.2), spread=1.0)
+    _assert_same(*_render_both(g, 1, 1))
+    empty = Gaussians.empty()
+    a = render(empty, EYE, intrinsics(9, 7, dtype=torch.float32), 9, 7, background=torch.ones(3), backend="cpu")
+    assert torch.equal(a.rgb, torch.ones(7, 9, 3)) and a.backend == "cpu"
+    behind = g.map(lambda t: t.clone())
+    behind.means[:, 2] *= -1
+    b = render(behind, EYE, intrinsics(9, 7, dtype=torch.float32), 9, 7, backend="cpu")
+    assert b.n_visible == 0 and b.alpha.abs().max() == 0
+    flat = g.map(lambda t: t.clone())
+    flat.log_scales[:, 1] = -40.0
+    _assert_same(*_render_both(flat, 20, 18))
+
+
+def test_cpu_rejects_float64():
+    g = random_scene(5, seed=1)
+    with pytest.raises(ValueError, match="float32"):
+        render(g, EYE.double(), intrinsics(8, 8), 8, 8, backend="cpu")
+
+
+def test_auto_picks_cpu_for_float32_and_torch_for_float64():
+    assert resolve_backend("auto", "cpu", torch.float32) == "cpu"
+    assert resolve_backend("auto", "cpu", torch.float64) == "torch"
+
+
+def test_auto_falls_back_to_torch_with_one_warning_when_build_fails(tmp_path):
+    code = (
+        "import warnings, torch\n"
+        "from stages.core.render import render\n"
+        "from stages.core.render.scenes import random_scene, intrinsics\n"
+        "g = random_scene(5, dtype=torch.float32)\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    outs = [render(g, torch.eye(4), intrinsics(8, 8, dtype=torch.float32), 8, 8) for _ in range(3)]\n"
+        "print([o.backend for o in outs], sum('falling back' in str(x.message) for x in w))\n"
+    )
+    env = dict(os.environ, TEHOR_CACHE_DIR=str(tmp_path), CXX="/nonexistent/c++")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "['torch', 'torch', 'torch'] 1"
