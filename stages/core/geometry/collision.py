@@ -1,8 +1,9 @@
-"""Both-ways interpenetration penalty through voxel SDFs (Jiang et al. 2020 style), pure torch.
+"""Both-ways interpenetration penalty through voxel SDFs (Jiang et al. 2020 style).
 
 ``L_collision = Σ_{h ∈ human points} max(0, −SDF_object(h)) + Σ_{o ∈ object points} max(0, −SDF_human(o))``
-(metres; sums of penetration depths).  Each SDF is a grid without autograd; the penalty is
-differentiable w.r.t. the *query* points, so the first term moves the human (and, through the
+(metres; sums of penetration depths).  Each SDF is a grid without autograd (built by
+:mod:`stages.core.geometry.sdf`); the penalty itself is pure torch (``grid_sample``) and
+is differentiable w.r.t. the *query* points, so the first term moves the human (and, through the
 similarity transform, the object pose) and the second moves the object.
 
 * The object is rigid: its SDF is built once in the canonical frame and queried under the pose

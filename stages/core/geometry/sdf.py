@@ -5,7 +5,8 @@ Sign convention: negative inside, positive outside, metres.
 Fast path (used by the optimizer): the SDF on a regular grid is computed from fixed surface
 samples (face ids + barycentrics, re-posed with the mesh): the unsigned distance is the distance
 to the nearest sample and the sign comes from the k nearest samples' face normals
-(inverse-distance-weighted vote of ``(q - p) · n``).  The grid is built without autograd;
+(inverse-distance-weighted vote of ``(q - p) · n``); the k-NN search is scipy's cKDTree on CPU
+and a chunked torch ``cdist`` on CUDA (the same neighbours).  The grid is built without autograd;
 queries interpolate it trilinearly (``grid_sample``, ``align_corners=True``) and are
 differentiable w.r.t. the query points (Jiang et al. 2020: the SDF of one body is sampled at the
 other's points).
@@ -57,19 +58,49 @@ class SurfaceSamples:
         return pts, n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
-def sdf_from_samples(query: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, k: int = 8) -> torch.Tensor:
-    """Approximate SDF (Q,) at ``query`` (Q, 3) from surface samples ``points``/``normals`` (S, 3)."""
+def sdf_from_samples(query: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, k: int = 8,
+                     method: str = "auto") -> torch.Tensor:
+    """Approximate SDF (Q,) at ``query`` (Q, 3) from surface samples ``points``/``normals`` (S, 3).
+
+    ``method``: "kdtree" (scipy cKDTree k-NN, fast on CPU), "brute" (chunked torch cdist, the
+    reference and the CUDA path) or "auto" (kdtree on CPU, brute on CUDA).  Both give the same
+    k nearest samples, hence the same values.
+    """
     q, p, n = query.detach().float(), points.detach().float(), normals.detach().float()
     k = min(k, p.shape[0])
-    out = torch.empty(q.shape[0], dtype=torch.float32, device=q.device)
+    if method == "auto":
+        method = "brute" if q.is_cuda else "kdtree"
+    if method == "kdtree":
+        d, idx = _knn_kdtree(q, p, k)
+    elif method == "brute":
+        d, idx = _knn_brute(q, p, k)
+    else:
+        raise ValueError(f"unknown SDF method {method!r} (auto, kdtree, brute)")
+    side = ((q[:, None, :] - p[idx]) * n[idx]).sum(-1)  # (Q, k) signed offsets along the normals
+    vote = (side / d.clamp_min(1e-6)).sum(1)
+    return torch.where(vote < 0, -d[:, 0], d[:, 0])
+
+
+def _knn_brute(q: torch.Tensor, p: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    ds, idxs = [], []
     step = max(1, _CHUNK_PAIRS // max(1, p.shape[0]))
     for i in range(0, q.shape[0], step):
-        qc = q[i:i + step]
-        d, idx = torch.cdist(qc, p).topk(k, dim=1, largest=False)  # (C, k)
-        side = ((qc[:, None, :] - p[idx]) * n[idx]).sum(-1)  # (C, k) signed offsets along normals
-        vote = (side / d.clamp_min(1e-6)).sum(1)
-        out[i:i + step] = torch.where(vote < 0, -d[:, 0], d[:, 0])
-    return out
+        _, idx = torch.cdist(q[i:i + step], p).topk(k, dim=1, largest=False)  # sorted ascending
+        ds.append((q[i:i + step, None, :] - p[idx]).norm(dim=-1))  # exact (cdist's matmul form is not)
+        idxs.append(idx)
+    return torch.cat(ds), torch.cat(idxs)
+
+
+def _knn_kdtree(q: torch.Tensor, p: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    from scipy.spatial import cKDTree
+
+    d, idx = cKDTree(p.cpu().numpy()).query(q.cpu().numpy(), k=k)
+    d, idx = torch.as_tensor(d, dtype=torch.float32), torch.as_tensor(idx, dtype=torch.long)
+    if k == 1:
+        d, idx = d[:, None], idx[:, None]
+    # recomputed in float32 torch exactly as the brute path does
+    d = (q[:, None, :] - p[idx]).norm(dim=-1)
+    return d.to(q.device), idx.to(q.device)
 
 
 @dataclass
@@ -96,13 +127,14 @@ class VoxelSDF:
         """Trilinearly interpolated SDF (P,) at points (P, 3); differentiable w.r.t. ``points``.
 
         Points outside the box read the clamped border value (kept >= 0: the box encloses the
-        surface with padding, so anything beyond it is outside).
+        surface with padding, so anything beyond it is outside) plus their distance to the box.
         """
         g = self.normalized(points).to(self.grid.dtype)
         vals = F.grid_sample(self.grid[None, None], g.view(1, -1, 1, 1, 3), mode="bilinear",
                              padding_mode="border", align_corners=True).view(-1)
-        outside = (g.abs() > 1.0).any(dim=1)
-        return torch.where(outside, vals.clamp_min(0.0), vals)
+        beyond = (g.abs() - 1.0).clamp_min(0.0) * (0.5 * (self.hi - self.lo))  # (P, 3) metres past the box
+        outside = (beyond > 0).any(dim=1)
+        return torch.where(outside, vals.clamp_min(0.0) + beyond.norm(dim=1), vals)
 
     @staticmethod
     def grid_points(lo: torch.Tensor, hi: torch.Tensor, resolution: int) -> torch.Tensor:
@@ -113,18 +145,18 @@ class VoxelSDF:
 
     @staticmethod
     def from_samples(points: torch.Tensor, normals: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
-                     resolution: int = 32, k: int = 8) -> "VoxelSDF":
+                     resolution: int = 32, k: int = 8, method: str = "auto") -> "VoxelSDF":
         """Grid SDF over [lo, hi] from surface samples (see :func:`sdf_from_samples`)."""
         lo, hi = lo.detach().float(), hi.detach().float()
         pts = VoxelSDF.grid_points(lo, hi, resolution).to(points.device)
-        vals = sdf_from_samples(pts.view(-1, 3), points, normals, k=k)
+        vals = sdf_from_samples(pts.view(-1, 3), points, normals, k=k, method=method)
         return VoxelSDF(grid=vals.view(resolution, resolution, resolution), lo=lo.to(points.device),
                         hi=hi.to(points.device))
 
     @staticmethod
     def from_mesh(vertices: torch.Tensor, faces: torch.Tensor, resolution: int = 32, padding: float = 0.05,
                   n_samples: int = 20000, lo: torch.Tensor | None = None, hi: torch.Tensor | None = None,
-                  generator: torch.Generator | None = None) -> "VoxelSDF":
+                  generator: torch.Generator | None = None, method: str = "auto") -> "VoxelSDF":
         """SDF of a mesh over its bounding box grown by ``padding`` (relative to the bbox diagonal),
         or over an explicit box ``lo``/``hi``."""
         v = vertices.detach().float()
@@ -133,7 +165,7 @@ class VoxelSDF:
             pad = padding * float((vhi - vlo).norm())
             lo, hi = vlo - pad, vhi + pad
         pts, nrm = SurfaceSamples.draw(v, faces, n_samples, generator).points_normals(v, faces)
-        return VoxelSDF.from_samples(pts, nrm, lo, hi, resolution)
+        return VoxelSDF.from_samples(pts, nrm, lo, hi, resolution, method=method)
 
 
 # ---- slow references ------------------------------------------------------------------------
