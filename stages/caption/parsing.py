@@ -35,6 +35,8 @@ EXTRA_SYNONYMS: dict[str, str] = {
 _VIEWER_WORDS = re.compile(r"\b(viewer|viewers|camera|image|picture|photo|our|my|screen)\b", re.I)
 _SIDE_RE = re.compile(r"\b(left|right)\b", re.I)
 _OUTPUT_RE = re.compile(r"(?:^|\b)output\s*[:\-]\s*", re.I)
+# Answers that are refusals or chatter, not the requested format.
+_REFUSAL_RE = re.compile(r"\b(sorry|i can ?not|i can't|i'm|i am|unable to|as an ai|apologi[sz]e|cannot help)\b", re.I)
 _NONE_RE = re.compile(r"^\s*(none|no contact|nothing|n/?a|no)\s*[.!]?\s*$", re.I)
 
 
@@ -89,6 +91,8 @@ def parse_holistic(answer: str) -> tuple[str, str]:
     part is not a short noun phrase.
     """
     payload = output_line(answer)
+    if _REFUSAL_RE.search(payload):
+        raise MalformedAnswer(f"the model did not answer in the requested format: {answer.strip()[:120]!r}")
     if "," not in payload:
         raise MalformedAnswer(f"expected 'Output: {{object}}, {{description}}', got {answer.strip()[:120]!r}")
     obj, desc = payload.split(",", 1)
@@ -145,6 +149,8 @@ def parse_contact(answer: str) -> ContactParse:
     """
     payload = output_line(answer).rstrip(" .")
     result = ContactParse()
+    if _REFUSAL_RE.search(payload):
+        raise MalformedAnswer(f"the model did not answer in the requested format: {answer.strip()[:120]!r}")
     if not payload.strip():
         raise MalformedAnswer(f"empty contact answer {answer.strip()[:120]!r}")
     if _NONE_RE.match(payload):
