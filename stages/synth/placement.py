@@ -181,7 +181,9 @@ def place_object(
             t[1] = floor_y - lowest
         away = t + R @ c0 - anchor
         away[1] = 0.0 if placement.on_floor else away[1]
-        away /= max(np.linalg.norm(away), 1e-9)
+        if np.linalg.norm(away) < 1e-6:  # no offset given: move it out to the person's left
+            away = np.array([1.0, 0.0, 0.0])
+        away /= np.linalg.norm(away)
         lam = _bisect(lambda s: dist_at(obj_mesh, t + s * away), 0.0, 2.0, placement.clearance)
         t = t + lam * away
         mesh = obj_mesh

@@ -123,9 +123,9 @@ SCENARIOS: dict[str, Scenario] = {
             contact=True,
             aims={
                 "right upper arm": mix((1, DOWN), (0.35, FORWARD), (0.05, RIGHT)),
-                "right forearm": mix((1, FORWARD), (0.2, LEFT), (0.1, UP)),
+                "right forearm": mix((1, FORWARD), (0.03, LEFT), (0.1, UP)),
                 "left upper arm": mix((1, DOWN), (0.35, FORWARD), (0.05, LEFT)),
-                "left forearm": mix((1, FORWARD), (0.2, RIGHT), (0.1, UP)),
+                "left forearm": mix((1, FORWARD), (0.03, RIGHT), (0.1, UP)),
             },
             placement=Placement(mode="between_hands", parts=("left hand", "right hand")),
             object_kinds=(("box", "box", (0.2, 0.2, 0.2), (0.3, 0.3, 0.3)),),
@@ -154,8 +154,8 @@ SCENARIOS: dict[str, Scenario] = {
             contact=True,
             aims={
                 **_RELAXED_ARMS,
-                "right thigh": mix((1, DOWN), (0.75, FORWARD), (0.05, RIGHT)),
-                "right shin": mix((1, DOWN), (0.15, FORWARD)),
+                "right thigh": mix((1, DOWN), (1.6, FORWARD), (0.05, RIGHT)),
+                "right shin": mix((1, DOWN), (0.1, FORWARD)),
             },
             placement=Placement(mode="under", parts=("right foot",)),
             object_kinds=(("sphere", "ball", (0.2, 0.2, 0.2), (0.26, 0.26, 0.26)),),
@@ -167,15 +167,13 @@ SCENARIOS: dict[str, Scenario] = {
             contact=True,
             aims={
                 **_RELAXED_ARMS,
-                "right upper arm": mix((1, RIGHT), (0.5, UP), (0.3, FORWARD)),
-                "right forearm": mix((1, UP), (0.2, LEFT)),
+                "right upper arm": mix((1, DOWN), (0.35, RIGHT)),
+                "right forearm": mix((1, DOWN), (0.3, RIGHT), (0.3, FORWARD)),
             },
-            placement=Placement(
-                mode="touch", parts=("right shoulder",), direction=UP, tilt_deg=(90.0, 0.0, 0.0)
-            ),
+            placement=Placement(mode="touch", parts=("right shoulder",), direction=mix((1, UP), (0.15, RIGHT))),
             object_kinds=(
-                ("cylinder", "log", (0.1, 0.1, 0.6), (0.14, 0.14, 0.8)),
                 ("box", "box", (0.25, 0.25, 0.2), (0.32, 0.35, 0.25)),
+                ("cylinder", "barrel", (0.22, 0.22, 0.25), (0.3, 0.3, 0.32)),
             ),
             sentence="A person is carrying a {obj} on their right shoulder.",
             contact_parts=("right shoulder",),

@@ -1,0 +1,116 @@
+"""Score a reconstruction (human mesh + object mesh) against a synthetic scene's GT, and compose
+the *initial* state of a workspace (init-human's body + init-object's pose) into meshes.
+
+The same function scores the state before optimization and after it, so the demo's and the
+benchmark's before/after columns are comparable.  Metrics follow the paper (section 4.2) with
+the root alignment: the prediction (human and object together) is translated so that its root
+joint (pelvis) coincides with the GT's.
+  - CD_human, CD_object: Chamfer distance in cm (``stages.core.geometry.chamfer_cm``: sum of the
+    two directed mean nearest-neighbour distances over 10k surface samples).
+  - contact: F1 of the predicted contact map (human vertices within 5 cm of the predicted object)
+    vs the GT one (``gt/human_contact.npy``); None for GT without contact.
+  - collision: % of predicted human vertices inside the predicted object (winding number).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+CONTACT_THRESH = 0.05
+
+
+def _mesh(path: Path) -> trimesh.Trimesh:
+    from stages.core.geometry import load_mesh
+
+    return load_mesh(path)
+
+
+def score(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,
+          pred_root: np.ndarray | None = None) -> dict:
+    """Metrics of (human, object) world meshes vs ``gt_dir`` (a scene's ``gt/`` folder).
+
+    ``pred_root`` (3,) the predicted root joint (default: mean of the human vertices, and likewise for the GT).
+    """
+    from stages.core.body import BodyParams, load_body_model
+    from stages.core.geometry import chamfer_cm, contact_f1, contact_vertices, inside_fraction
+
+    gt_dir = Path(gt_dir)
+    gt_h, gt_o = _mesh(gt_dir / "human_mesh.obj"), _mesh(gt_dir / "object_mesh.obj")
+    body = body or load_body_model("anny")
+    import torch
+
+    with torch.no_grad():
+        gt_params = BodyParams.load(gt_dir / "body.npz")
+        gt_root = body.forward(gt_params).joints[body.joint_index("pelvis")].double().numpy()
+    if pred_root is None:
+        pred_root = np.asarray(human.vertices).mean(0) - np.asarray(gt_h.vertices).mean(0) + gt_root
+    shift = gt_root - np.asarray(pred_root, dtype=np.float64)
+    h = trimesh.Trimesh(np.asarray(human.vertices) + shift, human.faces, process=False)
+    o = trimesh.Trimesh(np.asarray(obj.vertices) + shift, obj.faces, process=False)
+    gt_contact = np.load(gt_dir / "human_contact.npy")
+    out = {
+        "cd_human_cm": chamfer_cm(h, gt_h),
+        "cd_object_cm": chamfer_cm(o, gt_o),
+        "collision_pct": 100.0 * inside_fraction(np.asarray(h.vertices), o),
+        "alignment": "root (translate the prediction so its pelvis matches the GT's)",
+    }
+    if len(h.vertices) == len(gt_contact) and gt_contact.any():
+        pred_contact = contact_vertices(np.asarray(h.vertices), o, CONTACT_THRESH)
+        out["contact_f1"] = contact_f1(pred_contact, gt_contact)["f1"]
+    else:
+        out["contact_f1"] = None
+    return out
+
+
+def object_mesh_from_pose(canonical: trimesh.Trimesh, pose_path: Path) -> trimesh.Trimesh:
+    """The canonical object mesh placed by a pose.json (``x_world = s * R @ x_canon + t``)."""
+    from stages.object.pose import load_object_pose
+
+    R, t, s = load_object_pose(pose_path)
+    v = s * np.asarray(canonical.vertices) @ np.asarray(R).T + np.asarray(t)
+    return trimesh.Trimesh(v, canonical.faces, process=False)
+
+
+def body_mesh(body_npz: Path, body=None) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """(posed body mesh, root joint (3,)) of a body.npz."""
+    import torch
+
+    from stages.core.body import BodyParams, load_body_model
+
+    body = body or load_body_model("anny")
+    with torch.no_grad():
+        out = body.forward(BodyParams.load(body_npz))
+    root = out.joints[body.joint_index("pelvis")].double().numpy()
+    return trimesh.Trimesh(out.vertices.double().numpy(), body.faces.numpy(), process=False), root
+
+
+def _canonical_object(ws: Path, fallback: Path | None) -> trimesh.Trimesh:
+    for rel in ("object/mesh.obj", "object/mesh.glb", "object/mesh.ply"):
+        if (ws / rel).is_file():
+            return _mesh(ws / rel)
+    if fallback is not None:
+        return _mesh(fallback)
+    raise FileNotFoundError(f"{ws}: no object/mesh.* to place (run init-object with --mesh or a primitive)")
+
+
+def score_initial_state(ws: Path, gt_dir: Path, template: Path | None = None) -> dict:
+    """Metrics of the state the init stages produced: human/body.npz + object/pose.json."""
+    ws = Path(ws)
+    human, root = body_mesh(ws / "human" / "body.npz")
+    obj = object_mesh_from_pose(_canonical_object(ws, template), ws / "object" / "pose.json")
+    return score(human, obj, gt_dir, pred_root=root)
+
+
+def score_final_state(ws: Path, gt_dir: Path) -> dict:
+    """Metrics of to-mesh's meshes (root from optimize/body.npz)."""
+    ws = Path(ws)
+    _, root = body_mesh(ws / "optimize" / "body.npz")
+    return score(_mesh(ws / "mesh" / "human_mesh.obj"), _mesh(ws / "mesh" / "object_mesh.obj"), gt_dir, pred_root=root)
+
+
+def write_metrics(path: Path, data: dict) -> None:
+    Path(path).write_text(json.dumps(data, indent=2) + "\n")
