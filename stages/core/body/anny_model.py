@@ -1,0 +1,173 @@
+"""Anny (NAVER, Apache-2.0 code, CC0 MakeHuman assets) as a :class:`BodyModel`.
+
+The Anny model (default rig and topology, 104 bones, 13718 vertices, triangles) is built once per
+process through ``anny.Anny(...)`` (its data cache lives in $ANNY_CACHE_DIR) and used in float32.
+Anny works in a Z-up frame facing -Y; we convert to the body frame (x = left, y = down, facing
+-z) with ``ANNY_TO_BODY`` and centre the root joint at the origin.  Pose deltas are passed to
+Anny's forward kinematics in its "local-ref" parameterization (rotation about each bone's head
+in world-aligned axes), after rotating the axis-angle vectors into Anny's axes.
+"""
+
+from __future__ import annotations
+
+import re
+
+import torch
+
+from stages.core.body.model import COCO17, BodyModel, rigid
+from stages.core.body.parts import TORSO, PartRig, segment_parts
+from stages.core.body.rotations import axis_angle_to_matrix
+
+# body = ANNY_TO_BODY @ anny  (x' = x, y' = -z, z' = y): proper rotation.
+ANNY_TO_BODY = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+
+JOINT_ALIASES = {
+    "pelvis": "root", "spine": "spine03", "spine1": "spine04", "spine2": "spine03", "spine3": "spine01",
+    "neck": "neck01", "head": "head",
+    **{f"{s}_{j}": f"{b}.{S}" for s, S in (("left", "L"), ("right", "R"))
+       for j, b in (("hip", "upperleg01"), ("knee", "lowerleg01"), ("ankle", "foot"), ("shoulder", "upperarm01"),
+                    ("elbow", "lowerarm01"), ("wrist", "wrist"), ("collar", "clavicle"))},
+}
+
+_BONE_BASES = [
+    (r"^(root|pelvis\.[LR]|spine05)$", "hips"),
+    (r"^spine0[1-4]$", TORSO),
+    (r"^(clavicle|shoulder01)\.", "shoulder"),
+    (r"^upperarm0", "upper arm"),
+    (r"^(lowerarm0|wrist\.)", "forearm"),
+    (r"^(finger|metacarpal)", "hand"),
+    (r"^upperleg0", "thigh"),
+    (r"^lowerleg0", "lower leg"),
+    (r"^(foot|toe)", "foot"),
+    (r"^(neck0|head$|eye\.)", "neck"),  # head-bone vertices outside the head segmentation: neck
+]
+
+_HEAD_SEGMENTS = ["head", "eye_cavity.R", "eye_cavity.L", "mouth_cavity", "eye_front.L", "eye_back.L",
+                  "eye_front.R", "eye_back.R", "tongue"]
+_HIDDEN_SEGMENTS = ["eye_cavity.R", "eye_cavity.L", "mouth_cavity", "eye_back.L", "eye_back.R", "tongue"]
+
+
+def bone_base(name: str) -> tuple[str, str]:
+    """(base part, side) of an Anny bone, e.g. 'lowerarm02.L' -> ('forearm', 'left')."""
+    side = "left" if name.endswith(".L") else "right" if name.endswith(".R") else ""
+    for pattern, base in _BONE_BASES:
+        if re.search(pattern, name):
+            return base, side
+    raise KeyError(name)
+
+
+class AnnyBody(BodyModel):
+    name = "anny"
+    shape_dim = len(PHENOTYPES)
+    shape_bounds = (0.0, 1.0)
+
+    def __init__(self):
+        try:
+            import anny
+            from anny.face_segmentation import get_face_segmentation_mask
+        except ImportError as e:  # anny is a core dependency; say so clearly if it is broken
+            from stages.base import BackendUnavailable
+
+            raise BackendUnavailable(f"the Anny body model cannot be imported ({e})", hint="pip install anny==0.6.2")
+        m = anny.Anny(skinning_method="lbs").to(torch.float32)
+        m.requires_grad_(False)
+        if list(m.phenotype_labels) != list(PHENOTYPES):
+            raise RuntimeError(f"unexpected Anny phenotypes {m.phenotype_labels}")
+        self._anny = m
+        self.faces = m.faces.to(torch.int64)
+        self.bone_names = list(m.bone_labels)
+        self.bone_parents = [int(p) for p in m.bone_parents]
+        self.skin_weights = m.vertex_bone_weights.float().contiguous()
+        self.skin_indices = m.vertex_bone_indices.long().contiguous()
+        self.default_shape = torch.full((self.shape_dim,), 0.5)
+        self._C = ANNY_TO_BODY.clone()
+        self._C4 = rigid(self._C, torch.zeros(3))
+        self.joint_aliases = dict(JOINT_ALIASES)
+
+        regressor = anny.KeypointsRegressor.coco(m)
+        rows = [regressor.labels.index(k) for k in COCO17]
+        self.coco_regressor = regressor.regression_weights[rows].float().contiguous()
+
+        seg = {lab: get_face_segmentation_mask(m, [lab]) for lab in _HEAD_SEGMENTS + ["hand.L", "hand.R", "foot.L", "foot.R"]}
+        self._segment_vertices = {
+            "head": self._face_vertices(torch.stack([seg[s] for s in _HEAD_SEGMENTS]).any(0)),
+            "left hand": self._face_vertices(seg["hand.L"]),
+            "right hand": self._face_vertices(seg["hand.R"]),
+            "left foot": self._face_vertices(seg["foot.L"]),
+            "right foot": self._face_vertices(seg["foot.R"]),
+        }
+        self.sample_face_mask = ~torch.stack([seg[s] for s in _HIDDEN_SEGMENTS]).any(0)
+        self.rigid_weight_vertices = (self._segment_vertices["head"] | self._segment_vertices["left hand"]
+                                      | self._segment_vertices["right hand"])
+
+        c = self._canonical(torch.zeros(self.n_bones, 3), self.default_shape, {})
+        self._rest_default = c
+        dominant = self.skin_indices.gather(1, self.skin_weights.argmax(1, keepdim=True))[:, 0]
+        self._dominant_bone = dominant
+        self.landmark_names, ids = [], []
+        for side, S in (("left", "L"), ("right", "R")):
+            b = self.bone_names.index(f"finger2-3.{S}")
+            cand = torch.nonzero(dominant == b).flatten()
+            dist = (c["rest_vertices"][cand] - c["rest_joints"][b]).norm(dim=1)
+            self.landmark_names.append(f"{side}_index_fingertip")
+            ids.append(int(cand[dist.argmax()]))
+        self.landmark_vertices = torch.tensor(ids, dtype=torch.int64)
+        for name in self.landmark_names:
+            self.joint_aliases.setdefault(name, name)
+
+    def _face_vertices(self, face_mask: torch.Tensor) -> torch.Tensor:
+        mask = torch.zeros(int(self._anny.template_vertices.shape[0]), dtype=torch.bool)
+        mask[self.faces[face_mask].flatten()] = True
+        return mask
+
+    def _canonical(self, pose, shape, extra):
+        m = self._anny
+        dtype = torch.float32
+        empty = torch.zeros(1, 0, dtype=dtype)
+        coeffs = m._get_phenotype_blendshape_coefficients(shape.to(dtype)[None], empty, empty)
+        rest = m.get_rest_model(coeffs)
+        C = self._C
+        rot = axis_angle_to_matrix(pose[1:] @ C)  # body-frame axis-angle -> Anny axes: r_anny = C^T r
+        J = self.n_bones
+        deltas = torch.zeros(1, J, 4, 4, dtype=dtype)
+        deltas[0, 0] = torch.eye(4)
+        deltas[0, 1:, :3, :3] = rot
+        deltas[0, 1:, 3, 3] = 1.0
+        T_anny, _ = m.get_bone_transforms(deltas, rest["rest_bone_poses"])
+        h0 = rest["rest_bone_heads"][0, 0]
+        A = rigid(C.T, h0)  # canonical -> Anny rest
+        transforms = self._C4 @ T_anny[0] @ A
+        rest_vertices = (rest["rest_vertices"][0] - h0) @ C.T
+        rest_joints = (rest["rest_bone_heads"][0] - h0) @ C.T
+        return {"transforms": transforms, "rest_vertices": rest_vertices, "skin_vertices": rest_vertices,
+                "rest_joints": rest_joints}
+
+    def anny_forward_reference(self, pose: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
+        """Posed vertices (V, 3) in the body frame through Anny's own forward (test reference)."""
+        m = self._anny
+        C = self._C
+        rot = axis_angle_to_matrix(pose[1:] @ C)
+        deltas = torch.eye(4).repeat(1, self.n_bones, 1, 1)
+        deltas[0, 1:, :3, :3] = rot
+        out = m(pose_parameters=deltas, phenotype_kwargs=shape[None].float())
+        return out["vertices"][0] @ C.T
+
+    def _part_labels(self) -> torch.Tensor:
+        rest = self._rest_default
+        bases = [bone_base(self.bone_names[int(b)]) for b in self._dominant_bone]
+        j = rest["rest_joints"]
+        ix = self.joint_index
+        sides = ("left", "right")
+        rig = PartRig(
+            rest_vertices=rest["rest_vertices"],
+            bone_base=[b for b, _ in bases],
+            bone_side=[s for _, s in bases],
+            overrides={p: self._segment_vertices[p] for p in ("head", "left hand", "right hand", "left foot", "right foot")},
+            shoulder_joints={s: j[ix(f"{s}_shoulder")] for s in sides},
+            knee_joints={s: j[ix(f"{s}_knee")] for s in sides},
+            hip_joints={s: j[ix(f"{s}_hip")] for s in sides},
+            spine_joints=j[[self.bone_names.index(f"spine0{i}") for i in range(1, 5)]],
+        )
+        return segment_parts(rig)

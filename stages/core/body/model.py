@@ -1,0 +1,175 @@
+"""The body-model interface shared by Anny and SMPL-X.
+
+A model exposes its canonical mesh (``faces`` (F, 3), rest vertices for a shape), a rig of J
+bones with sparse skinning weights (``skin_weights`` / ``skin_indices`` (V, K)), and a
+differentiable :meth:`BodyModel.forward` from :class:`BodyParams` to :class:`BodyOutput`.
+Subclasses implement :meth:`_canonical` (the shape- and pose-dependent part in the body frame
+with the root joint at the origin); global orientation and translation are applied here.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import torch
+
+from stages.core.body.params import BodyOutput, BodyParams
+from stages.core.body.parts import part_sets
+from stages.core.body.rotations import axis_angle_to_matrix
+from stages.core.body.skinning import lbs
+from stages.core.body.vocabulary import PARTS, normalize_part
+
+# COCO-17 keypoint names in COCO order.
+COCO17 = (
+    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder", "right_shoulder",
+    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip",
+    "left_knee", "right_knee", "left_ankle", "right_ankle",
+)
+
+# Generic joint names every model maps (subclasses fill ``joint_aliases``).
+GENERIC_JOINTS = (
+    "pelvis", "spine", "spine1", "spine2", "spine3", "neck", "head",
+    "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+    "left_index_fingertip", "right_index_fingertip",
+)
+
+
+def rigid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(3, 3), (3,) -> (4, 4) homogeneous transform."""
+    top = torch.cat([R, t[:, None]], 1)
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=R.dtype, device=R.device)
+    return torch.cat([top, bottom], 0)
+
+
+class BodyModel:
+    """Base class.  Attributes set by subclasses:
+
+    name: "anny" | "smplx"; faces (F, 3) int64; bone_names (J); bone_parents (J) (root: -1);
+    skin_weights (V, K) float32, skin_indices (V, K) int64; landmark_names (E) with
+    landmark_vertices (E,) int64 (surface joints appended after the bones in ``joints``);
+    joint_aliases: generic name -> bone or landmark name; coco_regressor (17, V) float32;
+    shape_dim: S; default_shape (S,); shape_bounds: (lo, hi) or None;
+    rigid_weight_vertices (V,) bool — hands and face, whose weights Gaussians keep unsmoothed;
+    sample_face_mask (F,) bool — faces on the visible surface (no mouth/eye cavities).
+    """
+
+    name: str
+    faces: torch.Tensor
+    bone_names: list[str]
+    bone_parents: list[int]
+    skin_weights: torch.Tensor
+    skin_indices: torch.Tensor
+    landmark_names: list[str]
+    landmark_vertices: torch.Tensor
+    joint_aliases: dict[str, str]
+    coco_regressor: torch.Tensor
+    shape_dim: int
+    default_shape: torch.Tensor
+    shape_bounds: tuple[float, float] | None = None
+    rigid_weight_vertices: torch.Tensor
+    sample_face_mask: torch.Tensor
+
+    # ---- to implement --------------------------------------------------------------------
+    def _canonical(self, pose: torch.Tensor, shape: torch.Tensor, extra: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Return transforms (J, 4, 4) canonical -> body-frame posed (root at origin),
+        rest_vertices (V, 3) canonical, skin_vertices (V, 3) (rest + pose correctives, skinned),
+        rest_joints (J, 3) canonical bone heads."""
+        raise NotImplementedError
+
+    def _part_labels(self) -> torch.Tensor:
+        """(V,) int64 index into PARTS."""
+        raise NotImplementedError
+
+    # ---- shared ---------------------------------------------------------------------------
+    @property
+    def n_bones(self) -> int:
+        return len(self.bone_names)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.skin_weights.shape[0])
+
+    @property
+    def joint_names(self) -> list[str]:
+        """Names of the rows of ``BodyOutput.joints``: the bones, then the surface landmarks."""
+        return list(self.bone_names) + list(self.landmark_names)
+
+    def default_params(self) -> BodyParams:
+        """Rest pose (zero pose), average shape, identity orientation, root joint at the origin."""
+        return BodyParams(
+            model=self.name,
+            pose=torch.zeros(self.n_bones, 3),
+            shape=self.default_shape.clone(),
+            global_orient=torch.zeros(3),
+            transl=torch.zeros(3),
+            extra=self.default_extra(),
+        )
+
+    def default_extra(self) -> dict[str, torch.Tensor]:
+        return {}
+
+    def check_params(self, params: BodyParams) -> None:
+        """Raise ValueError when ``params`` do not fit this model."""
+        if params.model != self.name:
+            raise ValueError(f"body parameters are for model {params.model!r}, not {self.name!r}")
+        if tuple(params.pose.shape) != (self.n_bones, 3):
+            raise ValueError(f"pose has shape {tuple(params.pose.shape)}, expected ({self.n_bones}, 3) for {self.name}")
+        if tuple(params.shape.shape) != (self.shape_dim,):
+            raise ValueError(f"shape has shape {tuple(params.shape.shape)}, expected ({self.shape_dim},) for {self.name}")
+
+    def rest_vertices(self, shape: torch.Tensor | None = None) -> torch.Tensor:
+        """Canonical (rest pose, body frame, root at origin) vertices (V, 3) for ``shape``."""
+        p = self.default_params()
+        if shape is not None:
+            p.shape = shape
+        return self._canonical(p.pose, p.shape, p.extra)["rest_vertices"]
+
+    def forward(self, params: BodyParams) -> BodyOutput:
+        """Pose the body (differentiable w.r.t. every tensor of ``params``)."""
+        c = self._canonical(params.pose, params.shape, params.extra)
+        G = rigid(axis_angle_to_matrix(params.global_orient), params.transl)
+        T = G @ c["transforms"]
+        vertices = lbs(c["skin_vertices"], self.skin_weights, self.skin_indices, T)
+        heads = (T[:, :3, :3] @ c["rest_joints"][:, :, None]).squeeze(-1) + T[:, :3, 3]
+        joints = torch.cat([heads, vertices[self.landmark_vertices]], 0)
+        return BodyOutput(vertices=vertices, joints=joints, bone_transforms=T, rest_vertices=c["rest_vertices"])
+
+    __call__ = forward
+
+    def joint_index(self, name: str) -> int:
+        """Row of ``BodyOutput.joints`` for a generic name ("left_wrist") or a model bone name."""
+        target = self.joint_aliases.get(name, name)
+        names = self.joint_names
+        if target not in names:
+            raise KeyError(f"{self.name} has no joint {name!r}; generic names: {', '.join(GENERIC_JOINTS)}")
+        return names.index(target)
+
+    def keypoints_coco17(self, out: BodyOutput) -> torch.Tensor:
+        """COCO-17 keypoints (17, 3) in world space, regressed from the posed vertices."""
+        return self.coco_regressor @ out.vertices
+
+    @cached_property
+    def vertex_parts(self) -> torch.Tensor:
+        """(V,) int64 index into ``vocabulary.PARTS`` (every vertex has one part)."""
+        return self._part_labels()
+
+    @cached_property
+    def _part_sets(self) -> dict[str, torch.Tensor]:
+        return part_sets(self.vertex_parts)
+
+    def part_vertices(self, part: str) -> torch.Tensor:
+        """LongTensor of vertex ids of a vocabulary part; free text is normalized ("L palm" -> left hand),
+        a sided part without side ("hand") gives both sides."""
+        names = [part] if part in PARTS else normalize_part(part)
+        if not names:
+            return torch.zeros(0, dtype=torch.int64)
+        ids = [self._part_sets[n] for n in names]
+        return torch.unique(torch.cat(ids))
+
+    def parts_mask(self, parts: list[str]) -> torch.Tensor:
+        """(V,) bool: vertices in any of ``parts``."""
+        mask = torch.zeros(self.n_vertices, dtype=torch.bool)
+        for p in parts:
+            mask[self.part_vertices(p)] = True
+        return mask
