@@ -1,0 +1,138 @@
+"""Pose refinement through the project's differentiable Gaussian renderer: maximise soft mask IoU.
+
+The object Gaussians are posed by (R, t, s) (``x = s R x_c + t``; rotations compose on the
+quaternions, scales add log s), rendered in a low-resolution crop around the mask, and a few Adam
+steps update a rotation-vector delta, the translation and log s.  The exact rasterized silhouette
+IoU decides whether the refined pose replaces the start (it never makes the pose worse).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from stages.core.gaussians import Gaussians
+
+REFINE_SIZE = 96
+MAX_GAUSSIANS = 4000
+
+
+def axis_angle_to_matrix_t(v: torch.Tensor) -> torch.Tensor:
+    """Rotation vector (3,) -> (3, 3), differentiable (safe at 0)."""
+    theta2 = (v * v).sum()
+    theta = torch.sqrt(theta2 + 1e-12)
+    k = torch.stack([
+        torch.stack([v.new_zeros(()), -v[2], v[1]]),
+        torch.stack([v[2], v.new_zeros(()), -v[0]]),
+        torch.stack([-v[1], v[0], v.new_zeros(())]),
+    ])
+    a = torch.sin(theta) / theta
+    b = (1 - torch.cos(theta)) / (theta2 + 1e-12)
+    return torch.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
+
+
+def matrix_to_quat_t(R: torch.Tensor) -> torch.Tensor:
+    """(3, 3) -> wxyz (4,), differentiable for rotations away from 180 deg about an axis (w > 0 branch)."""
+    w = torch.sqrt(torch.clamp(1 + R[0, 0] + R[1, 1] + R[2, 2], min=1e-8)) / 2
+    return torch.stack([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+
+
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of wxyz quaternions, broadcasting (…, 4)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], -1)
+
+
+def posed_gaussians(g: Gaussians, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> Gaussians:
+    """Canonical Gaussians -> world: means s R x + t, quats q_R * q, log_scales + log s (differentiable)."""
+    q = g.quats / g.quats.norm(dim=-1, keepdim=True)
+    qR = matrix_to_quat_t(R)
+    return Gaussians(
+        means=s * g.means @ R.T + t,
+        quats=quat_mul(qR.expand_as(q), q),
+        log_scales=g.log_scales + torch.log(s),
+        opacity_logits=g.opacity_logits,
+        rgb=g.rgb,
+        sh_rest=g.sh_rest,
+    )
+
+
+def soft_iou(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    inter = (alpha * mask).sum()
+    return inter / (alpha.sum() + mask.sum() - inter).clamp_min(1e-6)
+
+
+def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: np.ndarray, K: np.ndarray, *,
+                    steps: int = 10, lr: float = 0.002, fix_depth: bool = False, seed: int = 0,
+                    backend: str = "auto", mesh: tuple[np.ndarray, np.ndarray] | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, float, dict]:
+    """A few Adam steps on (rotation delta, t, log s) maximising soft IoU of the rendered alpha with ``mask``.
+
+    g: canonical Gaussians; R (3, 3), t (3,), s: start pose; mask (H, W) bool; K (3, 3).
+    fix_depth keeps t_z (a depth from the human / a depth map is trusted; size adapts instead).
+    mesh: (vertices (V, 3) canonical, faces (F, 3)) to judge the result by exact silhouette IoU.
+    Returns (R, t, s, info) — the start pose when refinement did not raise that IoU.
+    """
+    from stages.core.render import render
+    from stages.object.pose_init import make_search_view
+
+    view = make_search_view(mask, K, size=REFINE_SIZE, margin=0.3)
+    Kc = torch.tensor(view.K, dtype=torch.float32)
+    target = torch.tensor(view.mask, dtype=torch.float32)
+    g = g.detach()
+    if len(g) > MAX_GAUSSIANS:  # keep it cheap: widen the survivors by the lost density
+        idx = torch.from_numpy(np.random.default_rng(seed).choice(len(g), MAX_GAUSSIANS, replace=False))
+        widen = 0.5 * float(np.log(len(g) / MAX_GAUSSIANS)) * torch.tensor([1.0, 1.0, 0.0])
+        g = g.index(idx)
+        g = Gaussians(g.means, g.quats, g.log_scales + widen, g.opacity_logits, g.rgb)
+    R0 = torch.tensor(R, dtype=torch.float32)
+    omega = torch.zeros(3, requires_grad=True)
+    dt = torch.zeros(3, requires_grad=True)
+    dlogs = torch.zeros((), requires_grad=True)
+    t0 = torch.tensor(t, dtype=torch.float32)
+    z0 = float(t[2])
+    opt = torch.optim.Adam([omega, dt, dlogs], lr=lr)
+    viewmat = torch.eye(4)
+    h, w = view.mask.shape
+    losses = []
+    for _ in range(steps):
+        opt.zero_grad()
+        Rk = axis_angle_to_matrix_t(omega) @ R0
+        delta = dt * z0 if not fix_depth else torch.cat([dt[:2] * z0, dt.new_zeros(1)])
+        tk = t0 + delta
+        sk = float(s) * torch.exp(dlogs)
+        out = render(posed_gaussians(g, Rk, tk, sk), viewmat, Kc, w, h, backend=backend)
+        loss = 1.0 - soft_iou(out.alpha, target)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    with torch.no_grad():
+        R_new = (axis_angle_to_matrix_t(omega) @ R0).double().numpy()
+        delta = dt * z0 if not fix_depth else torch.cat([dt[:2] * z0, dt.new_zeros(1)])
+        t_new = (t0 + delta).double().numpy()
+        s_new = float(s) * float(torch.exp(dlogs))
+    # re-orthonormalize (float32 drift)
+    U, _, Vt = np.linalg.svd(R_new)
+    R_new = U @ Vt
+    info = {"steps": steps, "loss_first": round(losses[0], 4) if losses else None,
+            "loss_last": round(losses[-1], 4) if losses else None, "accepted": True}
+    if mesh is not None:
+        before = exact_iou(mesh[0], mesh[1], R, t, s, K, mask)
+        after = exact_iou(mesh[0], mesh[1], R_new, t_new, s_new, K, mask)
+        info.update({"iou_before": round(before, 4), "iou_after": round(after, 4), "accepted": after > before})
+        if after <= before:
+            return np.asarray(R), np.asarray(t), float(s), info
+    return R_new, t_new, s_new, info
+
+
+def exact_iou(mesh_verts: np.ndarray, faces: np.ndarray, R, t, s, K, mask) -> float:
+    from stages.object.raster import mask_iou, silhouette
+
+    h, w = mask.shape
+    return mask_iou(silhouette(s * mesh_verts @ np.asarray(R).T + t, faces, K, w, h), mask)
