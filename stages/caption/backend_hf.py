@@ -69,6 +69,7 @@ def load_vlm(model_dir: str | Path | None, device: str = "cpu", max_new_tokens: 
             "caption (hf): transformers is not installed", hint="pip install 'tehor[diffusion]' (or pip install transformers)"
         ) from None
     transformers.logging.set_verbosity_error()
+    transformers.logging.disable_progress_bar()
     try:
         processor = AutoProcessor.from_pretrained(str(path), local_files_only=True)
         model = AutoModelForImageTextToText.from_pretrained(str(path), local_files_only=True)

@@ -272,6 +272,7 @@ class EmbeddingMatcher:
                 import transformers
 
                 transformers.logging.set_verbosity_error()
+                transformers.logging.disable_progress_bar()
                 cls._instance = cls(model_dir)
             except (ImportError, OSError) as e:
                 logging.getLogger("tehor").info("relation parser: embedding matcher unavailable (%s); rules only", e)
