@@ -1,0 +1,60 @@
+"""`tehor demo`: CLI validation, and the smallest scenario end to end at low resolution."""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+
+def _app():
+    from tehor_cli.app import app
+
+    return app
+
+
+def test_demo_lists_scenarios():
+    r = CliRunner().invoke(_app(), ["demo", "--list"])
+    assert r.exit_code == 0, r.output
+    for name in ("hold-right-hand", "sit-on", "stand-next-to"):
+        assert name in r.output
+
+
+@pytest.mark.parametrize("args, needle", [(["--scenario", "juggling"], "unknown"), (["--size", "8"], "--size"),
+                                          (["--steps", "0"], "--steps")])
+def test_demo_rejects_bad_options(args, needle, tmp_path):
+    r = CliRunner().invoke(_app(), ["demo", "--out", str(tmp_path / "d"), *args])
+    assert r.exit_code == 2, r.output
+    assert needle in r.output and "Traceback" not in r.output
+
+
+def _missing_stages() -> list[str]:
+    from stages.registry import PIPELINE
+
+    missing = []
+    for name, target in PIPELINE.items():
+        try:
+            importlib.import_module(target.split(":")[0])
+        except ImportError:
+            missing.append(name)
+    return missing
+
+
+def test_demo_end_to_end_small(tmp_path):
+    """The cheapest contact scene at 128², few optimize steps: every stage runs and both columns are filled."""
+    missing = _missing_stages()
+    if missing:
+        pytest.skip(f"stages not in this checkout yet: {', '.join(missing)}")
+    from tehor_cli.commands.demo import demo_scene
+
+    run = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, steps=20)
+    assert set(run.seconds) >= {"caption", "init-human", "init-object", "inpaint-bg", "optimize", "to-mesh", "evaluate"}
+    for col in (run.before, run.after):
+        assert col is not None
+        assert col["cd_human_cm"] >= 0 and col["cd_object_cm"] >= 0 and 0 <= col["collision_pct"] <= 100
+        assert col["contact_f1"] is not None
+    saved = json.loads((run.ws / "demo_metrics.json").read_text())
+    assert saved["before"]["cd_object_cm"] == pytest.approx(run.before["cd_object_cm"])
+    assert (run.ws / "eval.json").is_file()
