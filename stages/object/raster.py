@@ -48,7 +48,8 @@ def _front_faces(verts_cam: np.ndarray, faces: np.ndarray, near: float) -> np.nd
 
 def silhouette(verts_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int,
                near: float = 1e-3) -> np.ndarray:
-    """Binary silhouette (H, W) bool of a mesh: a pixel is inside when its centre is covered."""
+    """Binary silhouette (H, W) bool of a mesh: every pixel whose centre is covered, plus the pixels
+    cv2 draws along the triangle edges (a rim of at most one pixel; tests compare to an exact reference)."""
     import cv2
 
     img = np.zeros((height, width), np.uint8)
