@@ -1,0 +1,212 @@
+"""Synthetic HOI benchmark (issue 7): the whole pipeline on seeded scenes with ground truth.
+
+For every scene (``stages.synth``): generate, run caption / init-human / init-object / inpaint-bg /
+optimize / to-mesh / evaluate (``tehor_cli.commands.demo.run_pipeline_on_scene``), score the
+initial state (before optimize) and the final meshes with the same root-aligned metrics
+(``stages.synth.metrics``), and time every stage.  Writes a Table-1-style summary by contact /
+non-contact scenes:
+
+    docs/results.json            every scene's metrics and timings + the summary + the checks
+    docs/results.md              the tables (Markdown)
+    docs/images/hoi_example.png  input | before | after | turntable frame (the first contact scene)
+
+The issue's checks are evaluated and printed (PASS/FAIL); the exit code is 0 either way (a
+benchmark reports, it does not gate).
+
+    .venv/bin/python bench/hoi.py                      # 15 scenes (all scenarios; contact ones twice), 512²
+    .venv/bin/python bench/hoi.py --size 256 --steps 100 --scenes 12
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+for var, sub in {"ANNY_CACHE_DIR": "anny", "WARP_CACHE_PATH": "warp", "HF_HOME": "hf", "MPLCONFIGDIR": "mpl",
+                 "TEHOR_CACHE_DIR": "tehor"}.items():
+    os.environ.setdefault(var, str(ROOT / ".cache" / sub))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+METRIC_KEYS = ("cd_human_cm", "cd_object_cm", "contact_f1", "collision_pct")
+LABELS = {"cd_human_cm": "CD_human ↓", "cd_object_cm": "CD_object ↓", "contact_f1": "Contact ↑",
+          "collision_pct": "Collision (%) ↓"}
+
+
+def scene_list(n: int) -> list[tuple[str, int]]:
+    """(scenario, seed) pairs: every scenario with seed 0, then contact scenarios with seeds 1, 2, ... (round robin)."""
+    from stages.synth.recipes import CONTACT, NON_CONTACT
+
+    order = [(s, 0) for s in CONTACT + NON_CONTACT]
+    seed = 1
+    while len(order) < n:
+        for s in CONTACT + NON_CONTACT if seed % 2 == 0 else CONTACT:
+            order.append((s, seed))
+        seed += 1
+    return order[:n]
+
+
+def _mean(values):
+    vals = [v for v in values if v is not None]
+    return statistics.fmean(vals) if vals else None
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per group (contact / non-contact): mean of each metric before and after, and counts."""
+    out = {}
+    for group in ("contact", "non-contact"):
+        sel = [r for r in rows if r["group"] == group and r.get("after") and r.get("before")]
+        out[group] = {
+            "n": len(sel),
+            "before": {k: _mean(r["before"].get(k) for r in sel) for k in METRIC_KEYS},
+            "after": {k: _mean(r["after"].get(k) for r in sel) for k in METRIC_KEYS},
+        }
+    return out
+
+
+def checks(summary: dict) -> list[tuple[str, bool | None, str]]:
+    """The issue's acceptance checks on the summary: (description, passed (None: no data), values)."""
+    c, n = summary["contact"], summary["non-contact"]
+    res = []
+
+    def add(desc, a, b, ok):
+        if a is None or b is None:
+            res.append((desc, None, "no data"))
+        else:
+            res.append((desc, bool(ok(a, b)), f"{a:.3f} vs {b:.3f}"))
+
+    add("contact: CD_object after <= 0.6 x before", c["after"]["cd_object_cm"], c["before"]["cd_object_cm"],
+        lambda a, b: a <= 0.6 * b)
+    add("contact: Contact F1 after >= 0.5", c["after"]["contact_f1"], 0.5, lambda a, b: a >= b)
+    add("contact: Contact F1 after >= before + 0.15", c["after"]["contact_f1"], c["before"]["contact_f1"],
+        lambda a, b: a >= b + 0.15)
+    add("contact: collision after <= 1 %", c["after"]["collision_pct"], 1.0, lambda a, b: a <= b)
+    add("non-contact: CD_object after <= before", n["after"]["cd_object_cm"], n["before"]["cd_object_cm"],
+        lambda a, b: a <= b)
+    return res
+
+
+def _fmt(v) -> str:
+    return "—" if v is None else f"{v:.3f}"
+
+
+def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
+    lines = [
+        "# Synthetic HOI benchmark (`make bench-hoi`)",
+        "",
+        f"{meta['n_scenes']} seeded synthetic scenes (`stages.synth`), {meta['size']}² images, embedded (offline, CPU) "
+        f"backends, optimize steps: {meta['steps'] or 'stage default'}; generated {meta['date']} in "
+        f"{meta['total_s'] / 60:.1f} min on {meta['machine']}.",
+        "Metrics as in the paper (section 4.2), root-aligned: CD in cm (sum of both directed mean distances, "
+        "10k surface samples), Contact = F1 of human vertices within 5 cm of the object, Collision = % of "
+        "human vertices inside the object.  *Before optim.* is the state the init stages produce "
+        "(keypoint fit + weight-free object pose search).",
+        "",
+        "| Scenes | | " + " | ".join(LABELS[k] for k in METRIC_KEYS) + " |",
+        "|---|---|" + "---|" * len(METRIC_KEYS),
+    ]
+    for group in ("contact", "non-contact"):
+        s = summary[group]
+        for col, name in (("before", "Before optim."), ("after", "After optim.")):
+            vals = [s[col][k] if not (group == "non-contact" and k == "contact_f1") else None for k in METRIC_KEYS]
+            lines.append(f"| {group} (n={s['n']}) | {name} | " + " | ".join(_fmt(v) for v in vals) + " |")
+    lines += ["", "Checks (issue 7):", ""]
+    for desc, ok, vals in chk:
+        mark = "n/a" if ok is None else ("PASS" if ok else "FAIL")
+        lines.append(f"- {mark}: {desc} ({vals})")
+    lines += ["", "Per scene:", "", "| scene | seed | object | " + " | ".join(
+        f"{LABELS[k]} before → after" for k in METRIC_KEYS) + " | time (s) |", "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 1)]
+    for r in rows:
+        cells = []
+        for k in METRIC_KEYS:
+            b = (r.get("before") or {}).get(k)
+            a = (r.get("after") or {}).get(k)
+            cells.append(f"{_fmt(b)} → {_fmt(a)}")
+        err = f" ({r['error']})" if r.get("error") else ""
+        lines.append(f"| {r['scenario']}{err} | {r['seed']} | {r.get('object', '')} | " + " | ".join(cells)
+                     + f" | {sum(r.get('seconds', {}).values()):.0f} |")
+    stage_names = sorted({k for r in rows for k in r.get("seconds", {})}, key=lambda k: list(rows[0]["seconds"]).index(k)
+                         if k in rows[0].get("seconds", {}) else 99)
+    lines += ["", "Median time per stage (s):", "", "| " + " | ".join(stage_names) + " |",
+              "|" + "---|" * len(stage_names),
+              "| " + " | ".join(f"{statistics.median([r['seconds'][k] for r in rows if k in r.get('seconds', {})]):.1f}"
+                                for k in stage_names) + " |"]
+    lines += ["", "![input | before | after | turntable frame](images/hoi_example.png)", ""]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=15, help="number of scenes (>= 12 for the report)")
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--steps", type=int, default=None, help="optimize steps (default: the stage's default)")
+    ap.add_argument("--work", type=Path, default=ROOT / ".cache" / "bench_hoi", help="scenes and workspaces")
+    ap.add_argument("--docs", type=Path, default=ROOT / "docs", help="where results.{json,md} and images/ go")
+    ap.add_argument("--force", action="store_true", help="rerun every stage")
+    args = ap.parse_args()
+
+    from stages.synth.recipes import CONTACT
+    from stages.synth.scene import generate_scene, write_scene
+    from tehor_cli.commands.demo import run_pipeline_on_scene
+
+    rows: list[dict] = []
+    t_all = time.perf_counter()
+    picture_done = False
+    for i, (scenario, seed) in enumerate(scene_list(args.scenes)):
+        folder = args.work / f"{i:02d}-{scenario}-s{seed}"
+        print(f"[{i + 1}/{args.scenes}] {scenario} seed {seed}", flush=True)
+        row: dict = {"scenario": scenario, "seed": seed}
+        try:
+            t = time.perf_counter()
+            scene = generate_scene(scenario, seed=seed, size=args.size)
+            write_scene(scene, folder / "scene")
+            row |= {"group": "contact" if scene.info["contact_scenario"] else "non-contact",
+                    "object": scene.info["object_word"], "seconds": {"generate": time.perf_counter() - t}}
+            run = run_pipeline_on_scene(folder / "scene", folder / "ws", optimize_steps=args.steps, force=args.force)
+            row["seconds"] |= run.seconds
+            row["before"], row["after"] = run.before, run.after
+            if not picture_done and row["group"] == "contact" and run.before and run.after:
+                write_picture(folder, scene, args.docs / "images" / "hoi_example.png")
+                picture_done = True
+        except Exception as e:  # keep benchmarking the other scenes; the row records the failure
+            row.setdefault("group", "contact" if scenario in CONTACT else "non-contact")
+            row["error"] = f"{type(e).__name__}: {e}"
+            print(f"  failed: {row['error']}", flush=True)
+        rows.append(row)
+    summary = summarize(rows)
+    chk = checks(summary)
+    meta = {"n_scenes": len(rows), "size": args.size, "steps": args.steps, "date": time.strftime("%Y-%m-%d %H:%M"),
+            "total_s": time.perf_counter() - t_all, "machine": f"{os.cpu_count()} CPU cores"}
+    args.docs.mkdir(parents=True, exist_ok=True)
+    (args.docs / "results.json").write_text(json.dumps(
+        {"meta": meta, "summary": summary, "checks": [{"check": d, "passed": ok, "values": v} for d, ok, v in chk],
+         "scenes": rows}, indent=2, default=float) + "\n")
+    md = markdown(summary, rows, chk, meta)
+    (args.docs / "results.md").write_text(md)
+    print(md)
+    return 0
+
+
+def write_picture(folder: Path, scene, path: Path) -> None:
+    """input | before | after | turntable frame for one benchmark scene."""
+    from stages.core.imageio import write_rgb
+    from stages.synth.metrics import _canonical_object, _mesh, body_mesh, object_mesh_from_pose
+    from stages.synth.pictures import comparison_strip
+
+    ws = folder / "ws"
+    human0, _ = body_mesh(ws / "human" / "body.npz")
+    obj0 = object_mesh_from_pose(_canonical_object(ws, folder / "scene" / "object_template.obj"), ws / "object" / "pose.json")
+    after = (_mesh(ws / "mesh" / "human_mesh.obj"), _mesh(ws / "mesh" / "object_mesh.obj"))
+    strip = comparison_strip(scene.image, scene.camera, (human0, obj0), after)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_rgb(path, strip)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

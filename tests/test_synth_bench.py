@@ -1,0 +1,84 @@
+"""bench/hoi.py's scene list, summary and checks; the comparison picture."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def hoi():
+    spec = importlib.util.spec_from_file_location("bench_hoi", ROOT / "bench" / "hoi.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_scene_list_covers_every_scenario(hoi):
+    from stages.synth.recipes import CONTACT, NON_CONTACT, SCENARIOS
+
+    scenes = hoi.scene_list(12)
+    assert len(scenes) == 12 and len(set(scenes)) == 12
+    assert {s for s, _ in scenes} == set(SCENARIOS)
+    assert sum(s in CONTACT for s, _ in scenes) >= 5 and sum(s in NON_CONTACT for s, _ in scenes) >= 5
+    assert len(set(hoi.scene_list(40))) == 40
+
+
+def _row(group, before, after):
+    keys = ("cd_human_cm", "cd_object_cm", "contact_f1", "collision_pct")
+    return {"group": group, "scenario": "x", "seed": 0, "seconds": {"optimize": 1.0},
+            "before": dict(zip(keys, before, strict=True)), "after": dict(zip(keys, after, strict=True))}
+
+
+def test_summary_and_checks(hoi):
+    rows = [
+        _row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5)),
+        _row("contact", (6, 60, 0.3, 1.0), (5, 10, 0.8, 0.0)),
+        _row("non-contact", (6, 30, None, 0.0), (5, 35, None, 0.0)),
+        {"group": "contact", "scenario": "y", "seed": 1, "error": "StageFailed: x"},  # failed rows are left out
+    ]
+    s = hoi.summarize(rows)
+    assert s["contact"]["n"] == 2 and s["non-contact"]["n"] == 1
+    assert s["contact"]["before"]["cd_object_cm"] == pytest.approx(50)
+    assert s["contact"]["after"]["contact_f1"] == pytest.approx(0.7)
+    assert s["non-contact"]["after"]["contact_f1"] is None
+    res = {d: ok for d, ok, _ in hoi.checks(s)}
+    assert res["contact: CD_object after <= 0.6 x before"] is True  # 15 <= 30
+    assert res["contact: Contact F1 after >= before + 0.15"] is True
+    assert res["contact: collision after <= 1 %"] is True
+    assert res["non-contact: CD_object after <= before"] is False  # 35 > 30
+    md = hoi.markdown(s, rows, hoi.checks(s), {"n_scenes": 4, "size": 64, "steps": 5, "date": "d", "total_s": 6,
+                                               "machine": "m"})
+    assert "Before optim." in md and "After optim." in md and "FAIL: non-contact" in md
+
+
+def test_checks_without_data(hoi):
+    s = hoi.summarize([])
+    assert all(ok is None for _, ok, _ in hoi.checks(s))
+
+
+def test_comparison_strip_shows_the_difference():
+    from stages.core.camera import Camera
+    from stages.synth.pictures import comparison_strip
+
+    cam = Camera.from_fov(64, 64, 50)
+    human = trimesh.creation.capsule(height=1.0, radius=0.2)
+    human.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    human.apply_translation([0, 0, 3.0])
+    obj = trimesh.creation.box(extents=[0.3, 0.3, 0.3])
+    obj.apply_translation([0.4, 0, 3.0])
+    moved = obj.copy()
+    moved.apply_translation([-0.8, 0, 0])
+    img = np.zeros((64, 64, 3), dtype=np.float32)
+    strip = comparison_strip(img, cam, (human, moved), (human, obj))
+    assert strip.shape == (64, 256, 3)
+    before, after = strip[:, 64:128], strip[:, 128:192]
+    assert (np.abs(before - after).max(axis=2) > 0.1).sum() > 40  # the object moved (two ~7x7 px boxes)
+    orange = (after[..., 0] > 0.6) & (after[..., 2] < 0.4)
+    assert orange[:, 32:].sum() > orange[:, :32].sum()  # the final object is right of centre
