@@ -204,3 +204,23 @@ def test_to_mesh_bad_inputs_are_usage_errors(hoi_workspace, tmp_path):
     (bad / "optimize/object_pose.json").unlink()
     with pytest.raises(UsageError, match="tehor optimize"):
         _run(bad, tmp_path)
+
+
+def test_to_mesh_cli(hoi_workspace, tmp_path):
+    import shutil
+
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from tehor_cli.app import app
+
+    ws0, *_ = hoi_workspace
+    ws = tmp_path / "cli_ws"
+    shutil.copytree(ws0, ws)
+    Image.new("RGB", (320, 240)).save(ws / "input.png")
+    r = CliRunner().invoke(app, ["to-mesh", str(ws), "--preview-size", "64"])
+    assert r.exit_code == 0, r.output
+    assert (ws / "mesh/human_mesh.obj").is_file() and (ws / "mesh/scene.glb").is_file()
+    assert "up to date" in CliRunner().invoke(app, ["to-mesh", str(ws), "--preview-size", "64"]).output
+    bad = CliRunner().invoke(app, ["to-mesh", str(ws), "--backend", "magic"])
+    assert bad.exit_code == 2 and "backend" in bad.output

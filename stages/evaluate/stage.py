@@ -27,7 +27,7 @@ GAUSSIAN_INPUTS = ("optimize/human.ply", "optimize/object.ply")
 class EvalParams:
     backend: str = "metrics"
     gt_dir: str | None = None  # default: WS/gt when present
-    gt_files: tuple[Path, ...] = field(default=(), metadata=FILE)  # filled from gt_dir by the CLI (hashed)
+    gt_files: tuple[str, ...] = field(default=(), metadata=FILE)  # filled from gt_dir by the CLI (hashed)
     align: str = "root"  # root | procrustes | none
     samples: int = 10000  # surface samples per mesh for CD
     seed: int = 0
@@ -141,7 +141,7 @@ def run(ctx: StageContext, p: EvalParams) -> StageResult:
 
     _check(p)
     gdir = _gt_dir(p, ctx.ws)
-    files = tuple(p.gt_files) or (gt_files(gdir) if gdir is not None else ())
+    files = tuple(Path(f) for f in p.gt_files) or (gt_files(gdir) if gdir is not None else ())
     if not files and not (p.clip_model or p.vqa_model):
         raise UsageError("evaluate: no ground truth — pass --gt DIR (human_mesh.*, object_mesh.*), "
                          "or --clip-model / --vqa-model for text alignment only")
