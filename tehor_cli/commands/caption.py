@@ -13,7 +13,6 @@ from pathlib import Path
 import typer
 
 from stages.base import StageFailed, UsageError
-from stages.caption.stage import STAGE, CaptionParams
 from tehor_cli.console import info, warn
 from tehor_cli.options import (
     Device,
@@ -60,6 +59,7 @@ def register(app: typer.Typer) -> None:
         fov: float = Fov,
     ) -> None:
         """Describe the interaction: object, holistic prompt and contacting body parts (paper §3.2, §S5)."""
+        from stages.caption.stage import STAGE, CaptionParams
         if workspace is not None and len(targets) > 1:
             raise UsageError("-w/--workspace names one workspace; give one image with it (a batch uses ./<stem>/)")
         typed = any(v is not None for v in (object_, description, contact))
