@@ -170,7 +170,7 @@ def test_scene_gt_is_consistent(small_scene, body):
 
     for rel in ("input.png", "camera.json", "caption.json", "masks/human.png", "masks/object.png", "keypoints.json",
                 "object_template.obj", "gt/human_mesh.obj", "gt/object_mesh.obj", "gt/body.npz",
-                "gt/object_pose.json", "gt/human_contact.npy", "gt/scene.json"):
+                "gt/object_pose.json", "gt/human_contact.npy", "gt/scene.json", "gt/meta.json"):
         assert (folder / rel).is_file(), rel
     # body params reproduce the GT mesh
     with torch.no_grad():

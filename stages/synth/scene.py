@@ -9,7 +9,7 @@ contact labels.  ``write_scene(scene, folder)`` writes::
     input.png  camera.json  caption.json (typed caption: object, description, contact)
     masks/human.png  masks/object.png  keypoints.json  object_template.obj (canonical true mesh)
     gt/human_mesh.obj  gt/object_mesh.obj  gt/body.npz  gt/object_pose.json
-    gt/human_contact.npy  gt/scene.json  gt/background.png
+    gt/human_contact.npy  gt/scene.json  gt/meta.json  gt/background.png
 
 World = camera frame (OpenCV), metres.  ``gt/object_pose.json`` follows docs/CONTRACTS.md:
 ``x_world = s * R @ x_canon + t`` with ``object_template.obj`` the canonical mesh.
@@ -282,4 +282,17 @@ def write_scene(scene: Scene, folder: Path) -> Path:
     (folder / "gt" / "object_pose.json").write_text(json.dumps(scene.object_pose, indent=2) + "\n")
     np.save(folder / "gt" / "human_contact.npy", scene.contact)
     (folder / "gt" / "scene.json").write_text(json.dumps(scene.info | {"caption": scene.caption}, indent=2) + "\n")
+    (folder / "gt" / "meta.json").write_text(json.dumps(gt_meta(scene), indent=2) + "\n")
     return folder
+
+
+def gt_meta(scene: Scene) -> dict:
+    """``gt/meta.json`` as ``tehor evaluate --gt`` reads it (stages/evaluate/gt.py)."""
+    from stages.core.body import load_body_model
+
+    body = load_body_model("anny")
+    with torch.no_grad():
+        pelvis = body.forward(scene.body_params).joints[body.joint_index("pelvis")].double().numpy()
+    return {"pelvis": pelvis.tolist(), "dataset": "tehor-synth", "sample": f"{scene.scenario}-s{scene.seed}",
+            "category": scene.info["object_word"], "contact": bool(scene.contact.any()),
+            "scenario_contact": scene.info["contact_scenario"]}

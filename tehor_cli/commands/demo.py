@@ -42,17 +42,25 @@ class PipelineRun:
 
 def stage_overrides(name: str, scene_dir: Path, caption: dict, optimize_steps: int | None) -> dict[str, Any]:
     """The params the demo gives each stage, by field name (fields a stage lacks are ignored)."""
-    contact = ", ".join(caption.get("contact") or []) or "none"
-    return {
-        "caption": {"backend": "manual", "object": caption["object"], "description": caption["description"],
-                    "contact": contact},
-        "init-human": {"keypoints": scene_dir / "keypoints.json", "mask": scene_dir / "masks" / "human.png"},
-        "init-object": {"mask": scene_dir / "masks" / "object.png", "mesh": scene_dir / "object_template.obj"},
-        "inpaint-bg": {},
-        "optimize": {"steps": optimize_steps} if optimize_steps else {},
-        "to-mesh": {},
-        "evaluate": {"gt": scene_dir / "gt"},
-    }[name]
+    if name == "caption":
+        contact = ", ".join(caption.get("contact") or []) or "none"
+        return {"backend": "manual", "object": caption["object"], "description": caption["description"],
+                "contact": contact}
+    if name == "init-human":
+        return {"keypoints": scene_dir / "keypoints.json", "mask": scene_dir / "masks" / "human.png"}
+    if name == "init-object":
+        return {"mask": scene_dir / "masks" / "object.png", "mesh": scene_dir / "object_template.obj"}
+    if name == "optimize" and optimize_steps:
+        return {"steps": optimize_steps}
+    if name == "evaluate":
+        return {"gt_dir": str(scene_dir / "gt"), "gt_files": _gt_files(scene_dir / "gt")}
+    return {}
+
+
+def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
+    from stages.evaluate.gt import gt_files
+
+    return gt_files(gt_dir)
 
 
 def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | None = None, force: bool = False,
