@@ -9,6 +9,7 @@ malformed responses fail at once with a one-line reason.
 from __future__ import annotations
 
 import base64
+import http.client
 import json
 import logging
 import os
@@ -94,7 +95,7 @@ class ChatClient:
                     ) from None
                 wait = _retry_after(e) or self.backoff * 2 ** (attempt - 1)
                 reason = f"HTTP {status}"
-            except (urllib.error.URLError, TimeoutError, socket.timeout, ConnectionError) as e:
+            except (urllib.error.URLError, http.client.HTTPException, TimeoutError, socket.timeout, ConnectionError) as e:
                 reason = getattr(e, "reason", e)
                 if attempt > self.retries:
                     raise StageFailed(

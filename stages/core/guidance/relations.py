@@ -314,3 +314,34 @@ def total_relation_loss(relations: list[dict], geom: RelationGeometry) -> tuple[
         terms[rel["relation"]] = term
         total = total + float(rel.get("weight", 1.0)) * float(rel.get("confidence", 1.0)) * term
     return total, terms
+
+
+# ----------------------------------------------------------------------------- from a posed body
+JOINT_SOURCES = {  # RelationGeometry joint -> generic body joint name (hands/feet use part centroids)
+    "head": "head", "neck": "neck", "pelvis": "pelvis", "left_hip": "left_hip", "right_hip": "right_hip",
+    "left_shoulder": "left_shoulder", "right_shoulder": "right_shoulder", "left_knee": "left_knee",
+    "right_knee": "right_knee", "left_index_tip": "left_index_fingertip", "right_index_tip": "right_index_fingertip",
+}
+CENTROID_PARTS = {"left_hand": "left hand", "right_hand": "right hand", "left_foot": "left foot",
+                  "right_foot": "right foot"}
+SURFACE_PARTS = ("back", "chest", "hips", "left forearm", "right forearm")
+BODY_FRONT = (0.0, 0.0, -1.0)  # the person's front in the canonical body frame (docs/CONTRACTS.md, Body)
+
+
+def relation_geometry(body, out, box: ObjectBox, up: Tensor | None = None) -> RelationGeometry:
+    """Gather a :class:`RelationGeometry` from a posed body (``stages.core.body`` model and its
+    ``BodyOutput``), differentiable w.r.t. the body params through ``out``.
+
+    Hands and feet are the centroids of their vocabulary parts (palm/sole centre, what touches);
+    the head's forward axis is the head bone's rotation applied to the body-frame front (-z);
+    ``up`` defaults to the upright OpenCV camera's (0, -1, 0).
+    """
+    joints = {k: out.joints[body.joint_index(src)] for k, src in JOINT_SOURCES.items()}
+    for k, part in CENTROID_PARTS.items():
+        joints[k] = out.vertices[body.part_vertices(part)].mean(0)
+    head_R = out.bone_transforms[body.joint_index("head"), :3, :3]
+    front = torch.tensor(BODY_FRONT, dtype=head_R.dtype, device=head_R.device)
+    if up is None:
+        up = torch.tensor((0.0, -1.0, 0.0), dtype=head_R.dtype, device=head_R.device)
+    parts = {p: out.vertices[body.part_vertices(p)] for p in SURFACE_PARTS}
+    return RelationGeometry(joints=joints, head_forward=head_R @ front, box=box, up=up, part_points=parts)
