@@ -60,6 +60,13 @@ def register(app: typer.Typer) -> None:
         summary: bool = typer.Option(False, "--summary", help="print a table over the given workspaces' eval.json"),
         by: str = typer.Option(None, "--by", help="with --summary: group by a field (contact, meta.category, ...)"),
         csv: Path = typer.Option(None, "--csv", help="with --summary: also write the table as CSV"),
+        import_dataset: str = typer.Option(None, "--import", help="open3dhoi | behave: create WS (with WS/gt) from "
+                                           "the dataset sample given by --sample, then stop"),
+        sample: Path = typer.Option(None, "--sample", help="with --import: the dataset sample / frame folder"),
+        smplx_dir: Path = typer.Option(None, "--smplx-dir", help="with --import open3dhoi: SMPL-X model folder"),
+        kinect: str = typer.Option("k1", "--kinect", help="with --import behave: which Kinect's image (k0..k3)"),
+        calib: Path = typer.Option(None, "--calib", help="with --import behave: JSON {R, t} k1 -> that Kinect"),
+        intrinsics: Path = typer.Option(None, "--intrinsics", help="with --import behave: JSON {fx, fy, cx, cy}"),
         force: bool = Force, dry_run: bool = DryRun, device: str = Device,
     ) -> None:
         """Score a reconstruction against GT meshes (CD, contact F1, collision), or summarize many."""
@@ -67,6 +74,9 @@ def register(app: typer.Typer) -> None:
 
         if summary:
             _summary([Path(w) for w in workspaces], by, as_path(csv))
+            return
+        if import_dataset is not None:
+            _import(import_dataset, workspaces, sample, smplx_dir, kinect, calib, intrinsics, force)
             return
         if by is not None or csv is not None:
             raise UsageError("--by and --csv only go with --summary")
@@ -91,6 +101,19 @@ def register(app: typer.Typer) -> None:
         outcome = run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))
         if outcome.ran or (ws / "eval.json").is_file():
             _print_result(ws / "eval.json")
+
+
+def _import(dataset, workspaces, sample, smplx_dir, kinect, calib, intrinsics, force) -> None:
+    from stages.base import UsageError
+    from stages.evaluate.datasets import import_sample
+    from tehor_cli.console import out
+
+    if len(workspaces) != 1 or sample is None:
+        raise UsageError("--import needs one workspace folder to create and --sample DIR")
+    ws = import_sample(dataset, as_path(sample), as_path(workspaces[0]), force=force,
+                       smplx_dir=None if smplx_dir is None else str(as_path(smplx_dir)), kinect=kinect,
+                       calib=as_path(calib), intrinsics=as_path(intrinsics))
+    out.print(f"created {ws} (GT in {ws / 'gt'}); run the pipeline, then `tehor evaluate {ws}`")
 
 
 def _print_result(path: Path) -> None:
