@@ -47,16 +47,17 @@ SH_C3 = (
 
 @dataclass
 class Splats:
-    """M visible screen-space splats, in the input's dtype/device.
+    """The N input Gaussians as screen-space splats, in the input's dtype/device.
 
-    index (M,) long: which input Gaussian each splat is.  means2d (M, 2) pixels; conics (M, 3)
-    the inverse 2D covariance ``(a, b, c)`` = ``[[a, b], [b, c]]``; opacities (M,) in (0, 1] after
-    filter compensation; depths (M,) camera z; features (M, C) composited channels
-    (rgb, depth, group one-hots); extents (M, 2) half-size in pixels of the box outside which the
-    splat's alpha is < 1/255 (no gradient).
+    visible (N,) bool: the splat can touch the image (culled ones have finite placeholder values
+    and an empty footprint, so every tensor stays aligned with the input and no gather is needed).
+    means2d (N, 2) pixels; conics (N, 3) the inverse 2D covariance ``(a, b, c)`` =
+    ``[[a, b], [b, c]]``; opacities (N,) in (0, 1] after filter compensation; depths (N,) camera
+    z (no grad); features (N, C) composited channels (rgb, depth, group one-hots); extents (N, 2)
+    half-size in pixels of the box outside which the splat's alpha is < 1/255 (no grad).
     """
 
-    index: torch.Tensor
+    visible: torch.Tensor
     means2d: torch.Tensor
     conics: torch.Tensor
     opacities: torch.Tensor
@@ -65,7 +66,11 @@ class Splats:
     extents: torch.Tensor
 
     def __len__(self) -> int:
-        return int(self.index.shape[0])
+        return int(self.visible.shape[0])
+
+    @property
+    def n_visible(self) -> int:
+        return int(self.visible.sum())
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -134,38 +139,35 @@ def project(
     viewmat = viewmat.to(dtype=dtype, device=dev)
     K = K.to(dtype=dtype, device=dev)
     Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
 
     p_cam = g.means @ Rw.T + tw  # (N, 3)
-    z_all = p_cam[:, 2]
-    keep = z_all > near
-    idx = keep.nonzero().squeeze(1)
-    p = p_cam[idx]
-    x, y, z = p.unbind(-1)
+    x, y, z_raw = p_cam.unbind(-1)
+    in_front = z_raw > near
+    z = torch.where(in_front, z_raw, torch.ones_like(z_raw))  # placeholder keeps culled splats finite
 
-    # 3D covariance (with the 3D smoothing filter folded into the scales: Sigma + f I = R (S^2 + f) R^T).
-    s2 = torch.exp(2 * g.log_scales[idx])  # (M, 3)
-    opac = torch.sigmoid(g.opacity_logits[idx])
+    # 3D covariance R diag(s^2) R^T; the 3D smoothing filter adds f to every s^2 (isotropic).
+    s2 = torch.exp(2 * g.log_scales)  # (N, 3)
+    opac = torch.sigmoid(g.opacity_logits)
     if filter_3d is not None:
-        f = filter_3d.to(dtype=dtype, device=dev)[idx, None]
+        f = filter_3d.to(dtype=dtype, device=dev)[:, None]
         s2_f = s2 + f
         opac = opac * torch.sqrt(torch.prod(s2 / s2_f, dim=-1))
         s2 = s2_f
-    Rq = quat_to_rotmat(g.quats[idx])
-    M3 = Rw @ Rq  # rotation of the Gaussian in camera axes (M, 3, 3)
-    cov_cam = (M3 * s2[:, None, :]) @ M3.transpose(1, 2)
 
     # EWA: Jacobian of the perspective projection at the (FoV-clamped) mean, as in gsplat.
-    lim_x_pos = (width - cx) / fx + 0.3 * width / fx
-    lim_x_neg = cx / fx + 0.3 * width / fx
-    lim_y_pos = (height - cy) / fy + 0.3 * height / fy
-    lim_y_neg = cy / fy + 0.3 * height / fy
-    tx = z * torch.clamp(x / z, -lim_x_neg, lim_x_pos)
-    ty = z * torch.clamp(y / z, -lim_y_neg, lim_y_pos)
+    lim_x_pos, lim_x_neg = (width - cx) / fx + 0.3 * width / fx, cx / fx + 0.3 * width / fx
+    lim_y_pos, lim_y_neg = (height - cy) / fy + 0.3 * height / fy, cy / fy + 0.3 * height / fy
+    tx = torch.clamp(x / z, -lim_x_neg, lim_x_pos)
+    ty = torch.clamp(y / z, -lim_y_neg, lim_y_pos)
     zero = torch.zeros_like(z)
-    J = torch.stack([fx / z, zero, -fx * tx / (z * z), zero, fy / z, -fy * ty / (z * z)], -1).reshape(-1, 2, 3)
-    cov2 = J @ cov_cam @ J.transpose(1, 2)  # (M, 2, 2)
-    a, b, c = cov2[:, 0, 0], cov2[:, 0, 1], cov2[:, 1, 1]
+    J = torch.stack([fx / z, zero, -fx * tx / z, zero, fy / z, -fy * ty / z], -1).reshape(-1, 2, 3)
+    # A = J Rw Rq (N, 2, 3); Sigma2 = A diag(s^2) A^T.  Written with broadcasting, not bmm.
+    JR = (J.reshape(-1, 3) @ Rw).reshape(-1, 2, 3)
+    A = (JR[:, :, :, None] * quat_to_rotmat(g.quats)[:, None, :, :]).sum(2)
+    a = (A[:, 0] * A[:, 0] * s2).sum(-1)
+    b = (A[:, 0] * A[:, 1] * s2).sum(-1)
+    c = (A[:, 1] * A[:, 1] * s2).sum(-1)
     if mip_2d:
         det_raw = a * c - b * b
         a, c = a + MIP_2D_VARIANCE, c + MIP_2D_VARIANCE
@@ -174,48 +176,49 @@ def project(
     else:
         a, c = a + DILATION_3DGS, c + DILATION_3DGS
         det = a * c - b * b
-    conics = torch.stack([c / det, -b / det, a / det], -1)
-
+    conics = torch.stack([c, -b, a], -1) / det[:, None]
     means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)
 
     # Footprint: alpha = opac * exp(-q/2) >= 1/255  <=>  q <= 2 ln(255 opac); its bounding box.
     with torch.no_grad():
-        q_max = 2 * torch.log((opac / ALPHA_MIN).clamp_min(1.0))
-        ok = (opac >= ALPHA_MIN) & (det > 0)
-        r = torch.sqrt(q_max)
+        r = torch.sqrt(2 * torch.log((opac / ALPHA_MIN).clamp_min(1.0)))
         ext = torch.stack([r * torch.sqrt(a.clamp_min(0)), r * torch.sqrt(c.clamp_min(0))], -1) + EXTENT_MARGIN
         mx, my = means2d.unbind(-1)
-        ok &= (mx + ext[:, 0] > 0.5) & (mx - ext[:, 0] < width - 0.5)
-        ok &= (my + ext[:, 1] > 0.5) & (my - ext[:, 1] < height - 0.5)
-        ok &= torch.isfinite(means2d).all(-1) & torch.isfinite(ext).all(-1)
-    sel = ok.nonzero().squeeze(1)
+        vis = in_front & (opac >= ALPHA_MIN) & (det > 0)
+        vis &= (mx + ext[:, 0] > 0.5) & (mx - ext[:, 0] < width - 0.5)
+        vis &= (my + ext[:, 1] > 0.5) & (my - ext[:, 1] < height - 0.5)
+        vis &= torch.isfinite(means2d).all(-1) & torch.isfinite(ext).all(-1)
 
-    cam_pos = -Rw.T @ tw
-    dirs = g.means[idx[sel]] - cam_pos
-    dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    sh_rest = g.sh_rest[idx[sel]] if g.sh_rest is not None else None
-    color = eval_sh_colors(g.rgb[idx[sel]], sh_rest, dirs)
-    feats = [color, z[sel, None]]
+    if g.sh_rest is not None and g.sh_rest.shape[1] > 0:
+        cam_pos = -Rw.T @ tw
+        dirs = g.means - cam_pos
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        color = eval_sh_colors(g.rgb, g.sh_rest, dirs)
+    else:
+        color = g.rgb.clamp_min(0.0)
+    feats = [color, z[:, None]]
     if n_groups > 0:
-        onehot = torch.nn.functional.one_hot(groups[idx[sel]], n_groups).to(dtype)
-        feats.append(onehot)
+        feats.append(torch.nn.functional.one_hot(groups.long(), n_groups).to(dtype))
     return Splats(
-        index=idx[sel],
-        means2d=means2d[sel],
-        conics=conics[sel],
-        opacities=opac[sel],
-        depths=z[sel].detach(),
+        visible=vis,
+        means2d=means2d,
+        conics=conics,
+        opacities=opac,
+        depths=z.detach(),
         features=torch.cat(feats, -1),
-        extents=ext[sel],
+        extents=ext,
     )
 
 
 def pixel_ranges(splats: Splats, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inclusive pixel-index boxes of the splats: ``lo`` (M, 2) and ``hi`` (M, 2) as (x, y) long,
-    clamped to the image (pixel j is in the box when its centre j + 0.5 is within the extent)."""
+    """Inclusive pixel-index boxes of the splats: ``lo`` (N, 2) and ``hi`` (N, 2) as (x, y) long,
+    clamped to the image (pixel j is in the box when its centre j + 0.5 is within the extent).
+    Invisible splats get the empty box lo = (0, 0), hi = (-1, -1)."""
     m = splats.means2d.detach()
-    lo = torch.ceil(m - splats.extents - 0.5).long()
-    hi = torch.floor(m + splats.extents - 0.5).long()
+    vis = splats.visible[:, None]
+    lo = torch.ceil(torch.where(vis, m - splats.extents - 0.5, 0.0)).long()
+    hi = torch.floor(torch.where(vis, m + splats.extents - 0.5, 0.0)).long()
     lim = torch.tensor([width - 1, height - 1], device=m.device)
-    return lo.clamp_min(0).minimum(lim), hi.clamp_min(0).minimum(lim)
+    lo, hi = lo.clamp_min(0).minimum(lim), hi.clamp_min(0).minimum(lim)
+    return torch.where(vis, lo, 0), torch.where(vis, hi, -1)
 

@@ -19,8 +19,8 @@ def _pairs(splats: Splats, width: int, height: int) -> tuple[torch.Tensor, torch
     """All (splat index (P,), pixel id (P,)) pairs inside the footprint boxes."""
     dev = splats.means2d.device
     lo, hi = pixel_ranges(splats, width, height)
-    nx = hi[:, 0] - lo[:, 0] + 1
-    ny = hi[:, 1] - lo[:, 1] + 1
+    nx = (hi[:, 0] - lo[:, 0] + 1).clamp_min(0)
+    ny = (hi[:, 1] - lo[:, 1] + 1).clamp_min(0)
     counts = nx * ny
     sid = torch.repeat_interleave(torch.arange(len(splats), device=dev), counts)
     start = torch.cumsum(counts, 0) - counts
@@ -49,6 +49,14 @@ def _segment_exclusive_logsum(logs: torch.Tensor, first: torch.Tensor) -> torch.
     return excl - excl[first]
 
 
+def _segment_firsts(pix: torch.Tensor) -> torch.Tensor:
+    """For sorted segment ids (P,), the index of the first element of each element's segment (P,)."""
+    new_seg = torch.ones_like(pix, dtype=torch.bool)
+    new_seg[1:] = pix[1:] != pix[:-1]
+    pos = torch.arange(pix.shape[0], device=pix.device)
+    return torch.cummax(torch.where(new_seg, pos, 0), 0).values
+
+
 def composite_torch(splats: Splats, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Composite splats front to back.
 
@@ -59,25 +67,19 @@ def composite_torch(splats: Splats, width: int, height: int) -> tuple[torch.Tens
     n_pix = width * height
     with torch.no_grad():
         sid, pix = _pairs(splats, width, height)
-        _, valid = _alpha(splats, sid, pix, width)
-        sid, pix = sid[valid], pix[valid]
+        a, valid = _alpha(splats, sid, pix, width)
+        sid, pix, a = sid[valid], pix[valid], a[valid]
         # sort by (pixel, depth); a stable depth order breaks ties by input order
-        rank = torch.empty_like(splats.index)
+        rank = torch.empty(len(splats), dtype=torch.long, device=dev)
         rank[torch.argsort(splats.depths, stable=True)] = torch.arange(len(splats), device=dev)
         order = torch.argsort(pix * max(len(splats), 1) + rank[sid])
-        sid, pix = sid[order], pix[order]
+        sid, pix, a = sid[order], pix[order], a[order]
         # early stop: a pair contributes while the inclusive transmittance stays >= T_MIN
-        a, _ = _alpha(splats, sid, pix, width)
         logs = torch.log1p(-a.double())
-        new_seg = torch.ones_like(pix, dtype=torch.bool)
-        new_seg[1:] = pix[1:] != pix[:-1]
-        first = torch.cummax(torch.where(new_seg, torch.arange(pix.shape[0], device=dev), 0), 0).values
-        t_incl = torch.exp(_segment_exclusive_logsum(logs, first) + logs)
+        t_incl = torch.exp(_segment_exclusive_logsum(logs, _segment_firsts(pix)) + logs)
         keep = t_incl >= T_MIN
-        sid, pix, first_keep = sid[keep], pix[keep], None
-        new_seg = torch.ones_like(pix, dtype=torch.bool)
-        new_seg[1:] = pix[1:] != pix[:-1]
-        first_keep = torch.cummax(torch.where(new_seg, torch.arange(pix.shape[0], device=dev), 0), 0).values
+        sid, pix = sid[keep], pix[keep]
+        first_keep = _segment_firsts(pix)
 
     alpha, _ = _alpha(splats, sid, pix, width)
     logs = torch.log1p(-alpha.double())

@@ -131,7 +131,7 @@ def render(
 
     splats = project(gaussians, viewmat, K, width, height, groups, n_groups, filter_3d, mip_2d, near)
     feat, T = _composite(splats, width, height, backend)
-    return finish(feat, T, background, n_groups, backend, len(splats))
+    return finish(feat, T, background, n_groups, backend, splats.n_visible)
 
 
 def finish(feat, T, background, n_groups, backend, n_visible) -> RenderOutput:

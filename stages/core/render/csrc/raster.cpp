@@ -57,7 +57,7 @@ inline Tile tile_bounds(int t, int tiles_x, int W, int H) {
 
 extern "C" {
 
-// rects (M, 4) int32 inclusive pixel boxes [x0, y0, x1, y1] (already clamped to the image).
+// rects (M, 4) int32 inclusive pixel boxes [x0, y0, x1, y1] (clamped to the image; x1 < x0 = culled).
 // offsets (n_tiles + 1) int64 out.  Returns the number of (tile, splat) pairs.
 int64_t tehor_count_tiles(int M, const int32_t* rects, int W, int H, int64_t* offsets) {
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
@@ -65,6 +65,7 @@ int64_t tehor_count_tiles(int M, const int32_t* rects, int W, int H, int64_t* of
   std::memset(offsets, 0, sizeof(int64_t) * (n_tiles + 1));
   for (int m = 0; m < M; ++m) {
     const int32_t* r = rects + 4 * m;
+    if (r[2] < r[0] || r[3] < r[1]) continue;  // culled: empty box
     for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
       for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) offsets[ty * tiles_x + tx + 1] += 1;
   }
@@ -80,6 +81,7 @@ void tehor_fill_tiles(int M, const int32_t* rects, const int64_t* order, int W, 
   for (int k = 0; k < M; ++k) {
     const int m = (int)order[k];
     const int32_t* r = rects + 4 * m;
+    if (r[2] < r[0] || r[3] < r[1]) continue;
     for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
       for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) lists[cursor[ty * tiles_x + tx]++] = m;
   }
