@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -162,7 +163,7 @@ def generate_scene(
 
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
     noise = keypoint_noise or KeypointNoise()
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng([seed, zlib.crc32(sc.name.encode())])  # different people across scenarios
     body = load_body_model("anny")
 
     # --- body, posed in the body frame
