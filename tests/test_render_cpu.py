@@ -112,3 +112,20 @@ def test_auto_falls_back_to_torch_with_one_warning_when_build_fails(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "['torch', 'torch', 'torch'] 1"
+
+
+def test_explicit_cpu_backend_without_compiler_is_backend_unavailable(tmp_path):
+    code = (
+        "import torch\n"
+        "from stages.base import BackendUnavailable\n"
+        "from stages.core.render import render\n"
+        "from stages.core.render.scenes import random_scene, intrinsics\n"
+        "try:\n"
+        "    render(random_scene(5, dtype=torch.float32), torch.eye(4), intrinsics(8, 8, dtype=torch.float32), 8, 8, backend='cpu')\n"
+        "except BackendUnavailable as e:\n"
+        "    print('unavailable', e.exit_code, 'g++' in e.hint)\n"
+    )
+    env = dict(os.environ, TEHOR_CACHE_DIR=str(tmp_path), CXX="/nonexistent/c++")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "unavailable 3 True", out.stderr[-2000:]

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from stages.base import BackendUnavailable
 from stages.core.render.project import Splats, pixel_ranges
 
 _SRC = Path(__file__).with_name("csrc") / "raster.cpp"
@@ -92,7 +93,7 @@ def _build() -> ctypes.CDLL:
 
 
 def load_extension() -> ctypes.CDLL:
-    """The compiled library (built on first call); raises RuntimeError with the reason if it cannot be built."""
+    """The compiled library (built on first call); raises BackendUnavailable with the reason if it cannot be built."""
     global _LIB, _ERROR
     with _LOCK:
         if _LIB is None and _ERROR is None:
@@ -102,9 +103,9 @@ def load_extension() -> ctypes.CDLL:
                 msg = str(e).strip().splitlines()
                 _ERROR = f"{type(e).__name__}: {msg[-1] if msg else ''}"
         if _LIB is None:
-            raise RuntimeError(
-                f"the 'cpu' render backend could not be built ({_ERROR}); install a C++ compiler with OpenMP "
-                "(e.g. apt-get install g++) and ninja, or use backend='torch'"
+            raise BackendUnavailable(
+                f"the 'cpu' render backend could not be built ({_ERROR})",
+                hint="install a C++ compiler with OpenMP (e.g. apt-get install g++) and ninja, or use backend='torch'",
             )
         return _LIB
 
@@ -115,10 +116,10 @@ def cpu_extension_available(warn: bool = False) -> bool:
     try:
         load_extension()
         return True
-    except RuntimeError as e:
+    except BackendUnavailable as e:
         if warn and not _WARNED:
             _WARNED = True
-            warnings.warn(f"{e}; falling back to the slower 'torch' backend", RuntimeWarning, stacklevel=3)
+            warnings.warn(f"{e} ({e.hint}); falling back to the slower 'torch' backend", RuntimeWarning, stacklevel=3)
         return False
 
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from stages.base import BackendUnavailable
 from stages.core.gaussians import Gaussians
 from stages.core.render.project import Splats, project
 
@@ -123,7 +124,13 @@ def render(
     dtype, dev = gaussians.dtype, gaussians.device
     backend = resolve_backend(backend, dev, dtype)
     if backend == "gsplat":
-        from stages.core.render.gsplat_backend import render_gsplat
+        from stages.core.render.gsplat_backend import gsplat_available, render_gsplat
+
+        if not gsplat_available() or dev.type != "cuda":
+            raise BackendUnavailable(
+                f"render backend 'gsplat' needs the gsplat package and CUDA tensors (got tensors on {dev})",
+                hint="pip install 'gsplat>=1.4' on a CUDA machine (extra 'gpu'), or use backend='auto'",
+            )
 
         return render_gsplat(gaussians, viewmat, K, width, height, background, groups, n_groups, filter_3d, mip_2d, near)
     if backend == "cpu" and (dev.type != "cpu" or dtype != torch.float32):
