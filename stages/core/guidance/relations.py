@@ -17,6 +17,7 @@ distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a ca
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -226,7 +227,7 @@ class RelationGeometry:
     right_shoulder, left_hand, right_hand, left_index_tip, right_index_tip, left_foot, right_foot,
     left_knee, right_knee.  ``head_forward`` (3,) the head's facing direction.  ``up`` (3,) gravity
     up.  ``part_points``: optional vocabulary part -> (P,3) surface points (mean used) for subjects
-    that have no joint (back, chest, forearms).
+    that have no joint (back, chest, forearms); ``part_source``: or a function giving them on demand.
     """
 
     joints: dict[str, Tensor]
@@ -234,6 +235,7 @@ class RelationGeometry:
     box: ObjectBox
     up: Tensor
     part_points: dict[str, Tensor] = field(default_factory=dict)
+    part_source: Callable[[str], Tensor] | None = None  # vocabulary part -> (P,3), called on demand
 
     def frame(self) -> tuple[Tensor, Tensor]:
         j = self.joints
@@ -241,6 +243,8 @@ class RelationGeometry:
 
     def part(self, name: str) -> Tensor:
         """A (3,) point for a vocabulary part name ("right hand", "back", ...)."""
+        if name not in self.part_points and self.part_source is not None and name in SURFACE_PARTS:
+            self.part_points[name] = self.part_source(name)
         if name in self.part_points:
             return self.part_points[name].reshape(-1, 3).mean(0)
         key = name.replace(" ", "_")
@@ -343,5 +347,5 @@ def relation_geometry(body, out, box: ObjectBox, up: Tensor | None = None) -> Re
     front = torch.tensor(BODY_FRONT, dtype=head_R.dtype, device=head_R.device)
     if up is None:
         up = torch.tensor((0.0, -1.0, 0.0), dtype=head_R.dtype, device=head_R.device)
-    parts = {p: out.vertices[body.part_vertices(p)] for p in SURFACE_PARTS}
-    return RelationGeometry(joints=joints, head_forward=head_R @ front, box=box, up=up, part_points=parts)
+    return RelationGeometry(joints=joints, head_forward=head_R @ front, box=box, up=up,
+                            part_source=lambda part: out.vertices[body.part_vertices(part)])
