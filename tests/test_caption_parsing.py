@@ -38,6 +38,8 @@ def test_prompts_are_the_papers():
     ("Here is the answer.\nOutput: skateboard, A boy rides a skateboard.", "skateboard", "A boy rides a skateboard."),
     ("Output:\nkite, A girl flies a kite.", "kite", "A girl flies a kite."),
     ("cup, A woman holds a cup.", "cup", "A woman holds a cup."),
+    ("Output: {frisbee}, {A man is about to catch a frisbee.}", "frisbee", "A man is about to catch a frisbee."),
+    ('```json\n{"object": "bench", "description": "A man lies on a bench."}\n```', "bench", "A man lies on a bench."),
 ])
 def test_holistic_forgiving(answer, obj, desc):
     assert parse_holistic(answer) == (obj, desc)
@@ -66,6 +68,8 @@ def test_holistic_strict(answer):
     ("left hand, banana", ["left hand"], ["banana"]),
     ("the viewer's left hand, head", ["head"], ["the viewer's left hand"]),
     ("hand on the camera's right", [], ["hand on the camera's right"]),
+    ("Output: {left hand, right hand}", ["left hand", "right hand"], []),
+    ("Output: [hips]", ["hips"], []),
 ])
 def test_contact(answer, parts, unmapped):
     p = parse_contact(answer)

@@ -59,11 +59,15 @@ def _clean(text: str) -> str:
     return "\n".join(" ".join(line.split()) for line in t.split("\n")).strip()
 
 
+_PAIRS = {'"': '"', "'": "'", "“": "”", "{": "}", "[": "]", "(": ")", "<": ">"}
+
+
 def _strip_quotes(s: str) -> str:
+    """Remove quotes and template braces around a value ('"chair"', '{chair}', '[left hand]')."""
     s = s.strip()
-    while len(s) >= 2 and s[0] == s[-1] and s[0] in "\"'“”":
+    while len(s) >= 2 and s[0] in _PAIRS and s[-1] == _PAIRS[s[0]]:
         s = s[1:-1].strip()
-    return s.strip("\"'“” ").strip()
+    return s.strip("\"'“”{}[] ").strip()
 
 
 def output_line(answer: str) -> str:
@@ -84,13 +88,38 @@ def output_line(answer: str) -> str:
     return _strip_quotes(" ".join(lines))
 
 
+def _json_answer(answer: str) -> tuple[str, str] | None:
+    """``{"object": ..., "description": ...}`` answers (some chat models insist on JSON)."""
+    import json
+
+    t = _clean(answer)
+    start, end = t.find("{"), t.rfind("}")
+    if start < 0 or end <= start:
+        return None
+    try:
+        obj = json.loads(t[start:end + 1])
+    except ValueError:
+        return None
+    if not isinstance(obj, dict):
+        return None
+    o = obj.get("object") or obj.get("interacting object") or obj.get("interacting_object")
+    d = obj.get("description") or obj.get("holistic")
+    if isinstance(o, str) and isinstance(d, str) and o.strip() and d.strip():
+        return o.replace(",", " "), d
+    return None
+
+
 def parse_holistic(answer: str) -> tuple[str, str]:
     """``"Output: soccer ball, A woman is playing soccer..."`` -> ``("soccer ball", "A woman is ...")``.
 
     Raises :class:`MalformedAnswer` when there is no ``object, description`` split, or the object
     part is not a short noun phrase.
     """
-    payload = output_line(answer)
+    as_json = _json_answer(answer)
+    if as_json is not None:
+        payload = f"{as_json[0]}, {as_json[1]}"
+    else:
+        payload = output_line(answer)
     if _REFUSAL_RE.search(payload):
         raise MalformedAnswer(f"the model did not answer in the requested format: {answer.strip()[:120]!r}")
     if "," not in payload:
