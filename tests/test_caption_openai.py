@@ -221,3 +221,22 @@ def test_connection_refused(ctx):
     with pytest.raises(StageFailed, match="no answer from http://127.0.0.1:9/"):
         STAGE.run(ctx, CaptionParams(backend="openai", base_url="http://127.0.0.1:9/v1", model="m",
                                      timeout=0.5, retries=1, retry_backoff=0.01))
+
+
+def test_large_image_is_downscaled_before_sending(server, stage_ctx):
+    from io import BytesIO
+
+    from PIL import Image
+
+    write_rgb(stage_ctx.ws / "input.png", np.full((300, 500, 3), 0.3, np.float32))
+    server.script = [("ok", "Output: box, A man sits on a box."), ("ok", "hips")]
+    STAGE.run(stage_ctx, _params(server, max_image_side=100))
+    url = _texts_and_images(server.requests[0])[1][0]
+    with Image.open(BytesIO(base64.b64decode(url.split(",", 1)[1]))) as im:
+        assert im.format == "PNG" and im.size == (100, 60)
+
+
+def test_empty_answer(server, ctx):
+    server.script = [("ok", "   ")]
+    with pytest.raises(StageFailed, match="empty answer"):
+        STAGE.run(ctx, _params(server))
