@@ -20,10 +20,11 @@ def turntable(points: np.ndarray, center: np.ndarray, azimuth_deg: float) -> np.
 
 
 def render_views(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray, camera, size: int,
-                 azimuths=(0.0, 90.0), background: float = 1.0) -> list[np.ndarray]:
+                 azimuths=(0.0, 90.0), background: float | np.ndarray = 1.0) -> list[np.ndarray]:
     """One (H, W, 3) float32 image per azimuth.  verts (V, 3) world = camera frame, faces (F, 3),
     colors (V, 3) in [0, 1]; ``camera``: stages.core.camera.Camera or None (60 degree FoV square);
-    images are scaled so that the longer side is ``size`` pixels.  Flat shading with a headlight."""
+    images are scaled so that the longer side is ``size`` pixels.  Flat shading with a headlight.
+    ``background``: a grey level or an (h, w, 3) image in [0, 1] (resized to the render)."""
     from stages.core.camera import Camera
     from stages.object.raster import render_mesh
 
@@ -32,6 +33,11 @@ def render_views(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray, camer
     scale = size / max(camera.width, camera.height)
     cam = camera.scaled(max(16, round(camera.width * scale)), max(16, round(camera.height * scale)))
     K = cam.K.double().numpy()
+    if isinstance(background, np.ndarray):
+        from PIL import Image
+
+        im8 = Image.fromarray((np.clip(background, 0, 1) * 255 + 0.5).astype(np.uint8))
+        background = np.asarray(im8.resize((cam.width, cam.height), Image.BILINEAR), np.float32) / 255.0
     center = 0.5 * (verts.min(0) + verts.max(0))
     colors = np.asarray(colors, np.float32)
     return [render_mesh(turntable(verts, center, az), faces, K, cam.width, cam.height, colors,
