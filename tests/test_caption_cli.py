@@ -56,3 +56,9 @@ def test_batch_reports_each_failure(images):
                 "--retries", "0", "--timeout", "0.5")
     assert r.exit_code == 1
     assert "[1/2]" in r.output and "[2/2]" in r.output and "failed for 2 of 2" in r.output
+
+
+def test_dry_run_creates_nothing(images):
+    r = _invoke("caption", "a.jpg", "--dry-run", "--object", "x", "--description", "y")
+    assert r.exit_code == 0 and "would run" in r.output
+    assert not (images / "a").exists()

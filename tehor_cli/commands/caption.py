@@ -77,6 +77,9 @@ def register(app: typer.Typer) -> None:
                 info(f"[bold][{i}/{len(targets)}][/] {target}")
             ws = resolve_workspace(target, as_path(workspace), max_size=max_size, focal=focal, fov=fov,
                                    force=force, dry_run=dry_run)
+            if dry_run and not ws.exists():
+                info(f"caption: would run in the new workspace {ws} ({STAGE.backend_for(params, ws)} backend)")
+                continue
             try:
                 run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=dev)
             except StageFailed as e:
