@@ -75,7 +75,8 @@ def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: 
     """A few Adam steps on (rotation delta, t, log s) maximising soft IoU of the rendered alpha with ``mask``.
 
     g: canonical Gaussians; R (3, 3), t (3,), s: start pose; mask (H, W) bool; K (3, 3).
-    fix_depth keeps t_z (a depth from the human / a depth map is trusted; size adapts instead).
+    fix_depth keeps t_z (a depth from the human / a depth map is trusted; the size adapts); otherwise
+    the metric size s is kept and the depth adapts.
     mesh: (vertices (V, 3) canonical, faces (F, 3)) to judge the result by exact silhouette IoU.
     Returns (R, t, s, info) — the start pose when refinement did not raise that IoU.
     """
@@ -97,7 +98,7 @@ def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: 
     dlogs = torch.zeros((), requires_grad=True)
     t0 = torch.tensor(t, dtype=torch.float32)
     z0 = float(t[2])
-    opt = torch.optim.Adam([omega, dt, dlogs], lr=lr)
+    opt = torch.optim.Adam([omega, dt] + ([dlogs] if fix_depth else []), lr=lr)
     viewmat = torch.eye(4)
     h, w = view.mask.shape
     losses = []
@@ -106,7 +107,7 @@ def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: 
         Rk = axis_angle_to_matrix_t(omega) @ R0
         delta = dt * z0 if not fix_depth else torch.cat([dt[:2] * z0, dt.new_zeros(1)])
         tk = t0 + delta
-        sk = float(s) * torch.exp(dlogs)
+        sk = float(s) * torch.exp(dlogs)  # dlogs stays 0 unless the depth is fixed
         out = render(posed_gaussians(g, Rk, tk, sk), viewmat, Kc, w, h, backend=backend)
         loss = 1.0 - soft_iou(out.alpha, target)
         loss.backward()
