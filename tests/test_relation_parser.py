@@ -113,3 +113,22 @@ def test_embedding_paraphrases(embedding, text, obj, expected):
 def test_embedding_does_not_guess(embedding, text, obj):
     r = parse_relations(text, obj, matcher="embedding")
     assert r.relations == [] and r.unmatched
+
+
+@pytest.mark.parametrize("text, relation, subject", [
+    # the synthetic benchmark's sentences (stages/synth/recipes.py)
+    ("A person is holding a box in their right hand.", "holding", ["right hand"]),
+    ("A person is carrying a box with both hands in front of their chest.", "carrying", ["left hand", "right hand"]),
+    ("A person is resting their right foot on a box.", "leaning on", ["right foot"]),
+    ("A person is carrying a box on their right shoulder.", "carrying", ["right shoulder"]),
+    ("A person is looking at a box on the floor to their right.", "looking at", ["head"]),
+    ("A person is pointing at a box on the floor.", "pointing at", ["left hand", "right hand"]),
+    ("A person is reaching toward a box in front of them.", "reaching toward", ["left hand", "right hand"]),
+    ("A person is about to catch a box flying toward them.", "catching", ["left hand", "right hand"]),
+    ("A person is standing next to a box.", "next to", ["body"]),
+    ("A woman balances a box on her head.", "carrying", ["head"]),
+    ("A man leans on the box with his elbows.", "leaning on", ["left forearm", "right forearm"]),
+])
+def test_subject_parts_named_in_the_sentence(text, relation, subject):
+    rel = parse_relations(text, "box", matcher="rules").relations[0]
+    assert (rel.relation, rel.subject) == (relation, subject)

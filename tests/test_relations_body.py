@@ -52,3 +52,14 @@ def test_relation_gradient_reaches_the_pose(body):
     hold = relation_loss({"relation": "holding", "subject": ["right hand"], "mode": "any"},
                          relation_geometry(body, body.forward(p), target))
     assert torch.isfinite(hold) and hold > 0
+
+
+def test_carrying_on_the_shoulder_uses_the_skin(body):
+    out = body.forward(_posed(body))
+    shoulder_pts = out.vertices[body.part_vertices("right shoulder")]
+    top = shoulder_pts[shoulder_pts[:, 1].argmin()].detach()  # highest shoulder vertex (y down)
+    on_shoulder = ObjectBox(top + torch.tensor([0.0, -0.1, 0.0]), torch.full((3,), 0.1))  # resting on it
+    floating = ObjectBox(top + torch.tensor([0.0, -0.4, 0.0]), torch.full((3,), 0.1))
+    rel = {"relation": "carrying", "subject": ["right shoulder"], "mode": "all"}
+    assert relation_loss(rel, relation_geometry(body, out, on_shoulder)) < 1e-4
+    assert relation_loss(rel, relation_geometry(body, out, floating)) > 0.05

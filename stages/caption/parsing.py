@@ -171,6 +171,14 @@ def _map_phrase(phrase: str) -> list[str]:
     raise KeyError(phrase)
 
 
+def map_part_phrase(phrase: str) -> list[str]:
+    """Vocabulary names for one body-part phrase ("his elbows", "right hand fingers"); [] if unmappable."""
+    try:
+        return _map_phrase(phrase)
+    except KeyError:
+        return []
+
+
 def parse_contact(answer: str) -> ContactParse:
     """Parse a contact answer (``"Output: left hand, right hand"`` / ``"none"``) into vocabulary parts.
 

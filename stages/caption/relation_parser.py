@@ -20,6 +20,8 @@ import logging
 import re
 from dataclasses import dataclass, field
 
+from stages.caption.parsing import map_part_phrase
+
 HANDS = ["left hand", "right hand"]
 FEET = ["left foot", "right foot"]
 
@@ -61,7 +63,7 @@ SPECS: tuple[RelationSpec, ...] = (
                  ("reaching toward the {o}", "reaching out for the {o}", "extending an arm to grab the {o}")),
     RelationSpec("carrying", tuple(HANDS), "all", 1.0, True,
                  (r"\bcarr(?:y|ies|ying|ied)\b", r"\bhaul" + _V + r"\b", r"\blug(?:s|ging|ged)\b",
-                  r"\btransport" + _V + r"\b", r"\bmov(?:e|es|ing|ed)\b", r"\blift" + _V + r"\b", r"\bpick(?:s|ing|ed)? up\b"),
+                  r"\btransport" + _V + r"\b", r"\bbalanc(?:e|es|ing|ed) (?:a|an|the|his|her|their)\b", r"\bmov(?:e|es|ing|ed)\b", r"\blift" + _V + r"\b", r"\bpick(?:s|ing|ed)? up\b"),
                  ("carrying the {o}", "lifting the {o} off the ground", "moving the {o} from one place to another")),
     RelationSpec("holding", tuple(HANDS), "any", 1.0, True,
                  (r"\bhold" + _V + r"\b", r"\bheld\b", r"\bgrip" + r"(?:s|ping|ped)?\b", r"\bgrasp" + _V + r"\b",
@@ -82,7 +84,7 @@ SPECS: tuple[RelationSpec, ...] = (
                   r"\bsprawl" + _V + r"\b", r"\bnap(?:s|ping|ped)?\b"),
                  ("lying on the {o}", "lying down on the {o}", "stretched out flat on the {o}")),
     RelationSpec("leaning on", ("back",), "any", 1.0, True,
-                 (r"\blean" + _V + r"\b", r"\bprop(?:s|ping|ped) (?:\w+ )?(?:on|against)\b", r"\brest(?:s|ing|ed)? (?:\w+ )?(?:on|against)\b"),
+                 (r"\blean" + _V + r"\b", r"\bprop(?:s|ping|ped) (?:\w+ )?(?:on|against)\b", r"\brest(?:s|ing|ed)? (?:\w+ ){0,3}(?:on|against|upon)\b"),
                  ("leaning on the {o}", "leaning against the {o}", "propped up against the {o}")),
     RelationSpec("riding", ("hips",), "all", 1.0, True,
                  (r"\brid(?:e|es|ing)\b", r"\brode\b", r"\bpedal" + _V + r"\b", r"\bstraddl(?:e|es|ing|ed)\b",
@@ -122,9 +124,12 @@ NULL_PROTOTYPES = ("a person with the {o}", "a person and a {o} in a room", "the
 _TARGET_WINDOW = 8  # words after the verb in which the object must be named
 _PRONOUNS = {"it", "them", "one", "its"}
 _PERSON_OBJECT_PRONOUNS = r"(?:him|her|them|himself|herself|themselves|the person|the man|the woman)"
-_PART_WITH = re.compile(
-    r"\b(?:with|using|on|by)\s+(?:his|her|their|the|a|one|both|its)?\s*((?:left|right|both)\s+)?"
-    r"(hands?|arms?|feet|foot|legs?|knees?|fingers?|palms?|head|fists?|elbows?|forearms?|hips|back|shoulders?)\b",
+# A body part named with a determiner: "with his right foot", "in their right hand", "on her
+# shoulder", "resting their left foot", "with both hands", "with one hand".
+_PART_MENTION = re.compile(
+    r"\b(?:(with|using|in|on|onto|by|under|against)\s+)?(his|her|their|its|one|both|the|a)\s+((?:left|right)\s+)?"
+    r"(hands?|arms?|feet|foot|legs?|knees?|fingers?|palms?|head|fists?|elbows?|forearms?|hips|back|shoulders?"
+    r"|chest|thighs?|lap|shins?|toes?)\b",
     re.I,
 )
 
@@ -187,24 +192,45 @@ _SUPPRESSES = {"catching": {"holding", "throwing"}, "carrying": {"holding"}, "re
                "riding": {"sitting on"}, "throwing": {"holding"}, "kicking": {"holding"}}
 
 
+def _part_mentions(clause: str) -> list[tuple[str, str, str, str]]:
+    """(preposition, determiner, side, part word) for every body part named in the clause."""
+    return [((m.group(1) or "").lower(), m.group(2).lower(), (m.group(3) or "").strip().lower(), m.group(4).lower())
+            for m in _PART_MENTION.finditer(clause)]
+
+
+def _vocab(side: str, word: str) -> list[str]:
+    return map_part_phrase(f"{side} {word}".strip())
+
+
 def _subject_from_text(clause: str, spec: RelationSpec, contact: list[str]) -> tuple[list[str], str]:
-    """Subject parts: an effector named in the clause ("with his right foot") wins, then the contact
-    parts of the relation's kind, then the relation's default."""
+    """Subject parts: a part named in the clause ("with his right foot", "on their right shoulder")
+    wins, then the contact parts of the relation's kind, then the relation's default."""
     if spec.subject == ("body",):
         return ["body"], spec.mode
+    mentions = _part_mentions(clause)
     effector = _EFFECTOR_OF.get(spec.name)
+    if spec.name in ("carrying", "holding"):
+        # "carrying a box on their right shoulder / on her head": the part it rests on
+        for prep, _, side, word in mentions:
+            if prep in ("on", "onto") and word not in _EFFECTORS["hand"]:
+                parts = _vocab(side, word)
+                if parts:
+                    return parts, "all" if side else "any"
+    if spec.name == "leaning on":
+        for _, det, side, word in mentions:
+            parts = _vocab(side, word)
+            if parts:
+                return parts, "all" if side or det == "both" else "any"
     if effector:
-        for m in _PART_WITH.finditer(clause):
-            if m.group(2).lower() not in _EFFECTORS[effector]:
+        for _, det, side, word in mentions:
+            if word not in _EFFECTORS[effector]:
                 continue
-            side = (m.group(1) or "").strip().lower()
             base = "hand" if effector == "hand" else "foot"
             if side in ("left", "right"):
                 return [f"{side} {base}"], spec.mode
-            one = re.search(r"\bone\s+(?:hand|foot|arm|leg)\b", clause, re.I)
             names = HANDS if base == "hand" else FEET
             touching = [c for c in contact if c in names]
-            return (touching or list(names)), ("any" if one else spec.mode)
+            return (touching or list(names)), ("any" if det == "one" else "all" if det == "both" else spec.mode)
         names = HANDS if effector == "hand" else FEET
         touching = [c for c in contact if c in names]
         if touching and spec.name in ("holding", "carrying", "kicking", "throwing", "catching", "standing on"):

@@ -22,6 +22,8 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
+from stages.core.body.vocabulary import PARTS
+
 Tensor = torch.Tensor
 EPS = 1e-8
 
@@ -264,6 +266,21 @@ class RelationGeometry:
     def parts(self, names: list[str]) -> Tensor:
         return torch.stack([self.part(n) for n in names])
 
+    def touch_points(self, names: list[str], box: ObjectBox) -> Tensor:
+        """(S,3): per part, its surface point nearest the object when surface points are known
+        (a shoulder carrying a box touches it with its skin, not its joint), else :meth:`part`."""
+        out = []
+        for n in names:
+            pts = self.part_points.get(n)
+            if pts is None and self.part_source is not None and n in SURFACE_PARTS:
+                pts = self.part_points[n] = self.part_source(n)
+            if pts is None or n.endswith(("hand", "foot")):
+                out.append(self.part(n))
+            else:
+                pts = pts.reshape(-1, 3)
+                out.append(pts[box_sdf(pts, box).argmin()])
+        return torch.stack(out)
+
 
 def relation_loss(relation: dict, geom: RelationGeometry) -> Tensor:
     """The term for one parsed relation (a caption.json ``relations`` entry: relation, subject, mode, inverse)."""
@@ -279,7 +296,7 @@ def relation_loss(relation: dict, geom: RelationGeometry) -> Tensor:
         tips = torch.stack([j.get(f"{s}_index_tip", j[f"{s}_hand"]) for s in sides])
         return pointing_at_loss(shoulders, tips, box.center, mode)
     if name in ("reaching toward", "holding", "kicking", "leaning on", "standing on"):
-        pts = geom.parts(subject)
+        pts = geom.touch_points(subject, box) if name in ("holding", "leaning on", "kicking") else geom.parts(subject)
         if name == "reaching toward":
             return reaching_loss(pts, box, mode)
         if name == "holding":
@@ -290,7 +307,7 @@ def relation_loss(relation: dict, geom: RelationGeometry) -> Tensor:
             return leaning_on_loss(pts, box, mode)
         return standing_on_loss(pts, box, up, mode)
     if name in ("carrying", "catching", "throwing"):
-        pts = geom.parts(subject)
+        pts = geom.touch_points(subject, box) if name == "carrying" else geom.parts(subject)
         if name == "carrying":
             return carrying_loss(pts, box, j["pelvis"], up, mode)
         origin, R = geom.frame()
@@ -328,7 +345,7 @@ JOINT_SOURCES = {  # RelationGeometry joint -> generic body joint name (hands/fe
 }
 CENTROID_PARTS = {"left_hand": "left hand", "right_hand": "right hand", "left_foot": "left foot",
                   "right_foot": "right foot"}
-SURFACE_PARTS = ("back", "chest", "hips", "left forearm", "right forearm")
+SURFACE_PARTS = tuple(p for p in PARTS if not p.endswith(("hand", "foot")))  # touched with their skin
 BODY_FRONT = (0.0, 0.0, -1.0)  # the person's front in the canonical body frame (docs/CONTRACTS.md, Body)
 
 
