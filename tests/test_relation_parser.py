@@ -132,3 +132,13 @@ def test_embedding_does_not_guess(embedding, text, obj):
 def test_subject_parts_named_in_the_sentence(text, relation, subject):
     rel = parse_relations(text, "box", matcher="rules").relations[0]
     assert (rel.relation, rel.subject) == (relation, subject)
+
+
+def test_relations_for_caption():
+    from stages.caption.relation_parser import relations_for_caption
+
+    stored = [{"relation": "holding", "subject": ["left hand"]}]
+    assert relations_for_caption({"relations": stored}) is stored
+    typed = {"object": "box", "description": "A person is sitting on a box.", "contact": ["hips"]}
+    assert [r["relation"] for r in relations_for_caption(typed)] == ["sitting on"]
+    assert relations_for_caption({"object": "box"}) == []

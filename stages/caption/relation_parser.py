@@ -367,3 +367,19 @@ def parse_relations(holistic: str, object_name: str, contact: list[str] | None =
                 seen.add(rel.relation)
                 result.relations.append(rel)
     return result
+
+
+def relations_for_caption(caption: dict, matcher: str = "rules") -> list[dict]:
+    """The ``relations`` of a caption.json dict; parsed on the fly (rules by default) when the file
+    has none — e.g. a typed or synthetic caption that never went through ``tehor caption``.
+    Accepts ``holistic`` or ``description`` for the sentence."""
+    from dataclasses import asdict
+
+    if isinstance(caption.get("relations"), list):
+        return caption["relations"]
+    text = caption.get("holistic") or caption.get("description") or ""
+    if not text or caption.get("relation_matcher") == "off":
+        return []
+    contact = [c for c in caption.get("contact") or [] if isinstance(c, str)]
+    parsed = parse_relations(str(text), str(caption.get("object") or ""), contact, matcher=matcher)
+    return [asdict(r) for r in parsed.relations]
