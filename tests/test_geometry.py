@@ -126,6 +126,17 @@ def test_closest_point_on_triangle_regions():
         np.testing.assert_allclose(got.numpy(), q, atol=1e-12)
 
 
+def test_closest_point_numpy_twin_matches_torch():
+    from stages.core.geometry.nearest import closest_point_on_triangles_np
+
+    rng = np.random.default_rng(0)
+    p, a, b, c = (rng.normal(size=(5000, 3)) for _ in range(4))
+    b[:100] = a[:100]  # degenerate: segments
+    c[100:200] = a[100:200] = b[100:200]  # and points
+    ref = closest_point_on_triangles(*(torch.from_numpy(x) for x in (p, a, b, c))).numpy()
+    np.testing.assert_allclose(closest_point_on_triangles_np(p, a, b, c), ref, atol=1e-12)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_mesh_distance_fast_matches_reference_and_pcu(seed):
     mesh = random_blob(seed, subdiv=3)

@@ -83,15 +83,21 @@ class CollisionTerms:
 
 
 def collision_loss(human_points: torch.Tensor, object_points: torch.Tensor, object_sdf: RigidSDF,
-                   R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, human_sdf: VoxelSDF | None) -> CollisionTerms:
+                   R: torch.Tensor, t: torch.Tensor, s: torch.Tensor, human_sdf: VoxelSDF | None,
+                   reduction: str = "sum") -> CollisionTerms:
     """Both-ways penetration penalty.  human_points (P, 3), object_points (Q, 3) in world space;
-    ``human_sdf`` the current posed-human grid (None: that direction is skipped)."""
+    ``human_sdf`` the current posed-human grid (None: that direction is skipped).
+    ``reduction``: "sum" (Jiang et al.: total depth) or "mean" (depth averaged over each point set,
+    so the term's scale does not grow with the number of points)."""
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
     h_in_o = penetration_depth(object_sdf.query(human_points, R, t, s))
     if human_sdf is not None:
         o_in_h = penetration_depth(human_sdf.query(object_points))
     else:
         o_in_h = object_points.new_zeros(object_points.shape[0])
-    return CollisionTerms(loss=h_in_o.sum() + o_in_h.sum(), human_in_object=h_in_o, object_in_human=o_in_h)
+    reduce = torch.sum if reduction == "sum" else (lambda x: x.mean() if x.numel() else x.sum())
+    return CollisionTerms(loss=reduce(h_in_o) + reduce(o_in_h), human_in_object=h_in_o, object_in_human=o_in_h)
 
 
 def object_box(object_points: torch.Tensor, margin: float = 0.03) -> tuple[torch.Tensor, torch.Tensor]:

@@ -72,6 +72,41 @@ def closest_point_on_triangles(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor
     return result
 
 
+def closest_point_on_triangles_np(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Numpy twin of :func:`closest_point_on_triangles` for the no-grad search (same regions and
+    order, component-wise arithmetic: several times faster on CPU).  (N, 3) each -> (N, 3)."""
+
+    def dot(x, y):
+        return x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1] + x[:, 2] * y[:, 2]
+
+    def div(num, den):
+        ok = np.abs(den) > 1e-30
+        return np.where(ok, num / np.where(ok, den, 1.0), 0.0)
+
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    bp = p - b
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    cp = p - c
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    out = a + ab * div(vb, denom)[:, None] + ac * div(vc, denom)[:, None]
+    m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    out[m] = (b + (c - b) * div(d4 - d3, (d4 - d3) + (d5 - d6))[:, None])[m]
+    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    out[m] = (a + ac * div(d2, d2 - d6)[:, None])[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    out[m] = (a + ab * div(d1, d1 - d3)[:, None])[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    return out
+
+
 @dataclass
 class ClosestOnMesh:
     """Result of :func:`closest_on_mesh`: distance (P,), face index (P,), closest point (P, 3) (numpy float64)."""
@@ -83,24 +118,20 @@ class ClosestOnMesh:
 
 def _closest_on_faces(points: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closest point of each points[i] on tris[i] (pairs, float64).  points (N,3), tris (N,3,3) -> (N,), (N,3)."""
-    with torch.no_grad():
-        p = torch.from_numpy(points)
-        t = torch.from_numpy(tris)
-        q = closest_point_on_triangles(p, t[:, 0], t[:, 1], t[:, 2])
-        d = (p - q).norm(dim=-1)
-    return d.numpy(), q.numpy()
+    q = closest_point_on_triangles_np(points, tris[:, 0], tris[:, 1], tris[:, 2])
+    return np.linalg.norm(points - q, axis=1), q
 
 
-def _closest_brute(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Reference: index of the closest face for each point, all pairs, chunked.  -> (P,) int64."""
-    tris = torch.from_numpy(v[f])  # (F, 3, 3)
+def _closest_brute(points: np.ndarray, v: np.ndarray, f: np.ndarray, device: str | torch.device = "cpu") -> np.ndarray:
+    """Reference (and the CUDA path): index of the closest face for each point, all pairs, chunked.  -> (P,) int64."""
+    tris = torch.from_numpy(v[f]).to(device)  # (F, 3, 3)
     best = np.empty(len(points), dtype=np.int64)
     step = max(1, _BRUTE_PAIRS // max(1, len(f)))
     with torch.no_grad():
         for s in range(0, len(points), step):
-            p = torch.from_numpy(points[s : s + step])[:, None, :]  # (c, 1, 3)
+            p = torch.from_numpy(points[s : s + step]).to(device)[:, None, :]  # (c, 1, 3)
             q = closest_point_on_triangles(p, tris[None, :, 0], tris[None, :, 1], tris[None, :, 2])
-            best[s : s + step] = ((p - q) ** 2).sum(-1).argmin(dim=1).numpy()
+            best[s : s + step] = ((p - q) ** 2).sum(-1).argmin(dim=1).cpu().numpy()
     return best
 
 
@@ -143,10 +174,11 @@ def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 1
     return best_face
 
 
-def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree") -> ClosestOnMesh:
+def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree", device: str | torch.device = "cpu") -> ClosestOnMesh:
     """Exact closest point on a triangle mesh for each query point (no gradients; numpy float64).
 
-    points (P, 3); mesh: mesh-like.  ``method``: "kdtree" (fast) or "brute" (reference).
+    points (P, 3); mesh: mesh-like.  ``method``: "kdtree" (fast on CPU) or "brute" (reference;
+    runs its all-pairs search on ``device``, so it is the fast path on CUDA).
     """
     v, f = as_vf(mesh)
     pts = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points, dtype=np.float64)
@@ -156,7 +188,7 @@ def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree") -> ClosestOn
     if len(pts) == 0:
         return ClosestOnMesh(np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)))
     if method == "brute":
-        face = _closest_brute(pts, v, f)
+        face = _closest_brute(pts, v, f, device)
     elif method == "kdtree":
         face = _closest_kdtree(pts, v, f)
     else:
@@ -165,8 +197,11 @@ def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree") -> ClosestOn
     return ClosestOnMesh(distance=d, face=face, point=q)
 
 
-def nearest_index(points: np.ndarray, targets: np.ndarray, method: str = "kdtree") -> np.ndarray:
-    """Index of the nearest target point for each query point.  points (P,3), targets (Q,3) -> (P,) int64."""
+def nearest_index(points: np.ndarray, targets: np.ndarray, method: str = "kdtree",
+                  device: str | torch.device = "cpu") -> np.ndarray:
+    """Index of the nearest target point for each query point.  points (P,3), targets (Q,3) -> (P,) int64.
+
+    ``method="brute"`` runs chunked ``torch.cdist`` on ``device`` (the CUDA path)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     if len(targets) == 0:
@@ -176,12 +211,13 @@ def nearest_index(points: np.ndarray, targets: np.ndarray, method: str = "kdtree
 
         return cKDTree(targets).query(points, k=1)[1].astype(np.int64)
     if method == "brute":
-        t = torch.from_numpy(targets)
+        t = torch.from_numpy(targets).to(device)
         out = np.empty(len(points), dtype=np.int64)
         step = max(1, _BRUTE_PAIRS // len(targets))
         with torch.no_grad():
             for s in range(0, len(points), step):
-                out[s : s + step] = torch.cdist(torch.from_numpy(points[s : s + step]), t).argmin(dim=1).numpy()
+                chunk = torch.from_numpy(points[s : s + step]).to(device)
+                out[s : s + step] = torch.cdist(chunk, t).argmin(dim=1).cpu().numpy()
         return out
     raise ValueError(f"nearest_index: unknown method {method!r} (kdtree | brute)")
 
@@ -205,7 +241,7 @@ def nearest_distance(points: torch.Tensor, surface: Any, method: str = "auto") -
     query = points.detach().cpu().double().numpy()
     if is_mesh_like(surface) and not isinstance(surface, torch.Tensor):
         verts_t = surface[0] if isinstance(surface, (tuple, list)) else None
-        hit = closest_on_mesh(query, surface, method=method)
+        hit = closest_on_mesh(query, surface, method=method, device=points.device)
         _, faces = as_vf(surface)
         if isinstance(verts_t, torch.Tensor) and verts_t.requires_grad:
             tri_idx = torch.as_tensor(faces[hit.face], device=verts_t.device)
@@ -218,6 +254,6 @@ def nearest_distance(points: torch.Tensor, surface: Any, method: str = "auto") -
     targets = surface if isinstance(surface, torch.Tensor) else torch.as_tensor(np.asarray(surface))
     if targets.ndim != 2 or targets.shape[1] != 3:
         raise ValueError(f"nearest_distance: surface points must be (Q, 3), got {tuple(targets.shape)}")
-    idx = nearest_index(query, targets.detach().cpu().double().numpy(), method=method)
+    idx = nearest_index(query, targets.detach().cpu().double().numpy(), method=method, device=points.device)
     q = targets[torch.as_tensor(idx, device=targets.device)].to(device=points.device, dtype=points.dtype)
     return (points - q).norm(dim=-1)
