@@ -67,15 +67,18 @@ def predict_depth(image: np.ndarray, model_dir: Path, device: str = "cpu") -> De
 
     ZoeDepth and Depth Anything "metric" models predict metres; other DPT / Depth Anything models
     predict relative inverse depth (disparity).  image (H, W, 3) float [0, 1].
+    Raises ``stages.object.masks.ModelLoadError`` when the folder does not load.
     """
     import torch
     import torch.nn.functional as F
     from PIL import Image
     from transformers import AutoConfig, AutoImageProcessor, AutoModelForDepthEstimation
 
-    cfg = AutoConfig.from_pretrained(str(model_dir), local_files_only=True)
-    proc = AutoImageProcessor.from_pretrained(str(model_dir), local_files_only=True)
-    model = AutoModelForDepthEstimation.from_pretrained(str(model_dir), local_files_only=True).to(device).eval()
+    from stages.object.masks import load_pretrained
+
+    cfg = load_pretrained(AutoConfig, model_dir, "--depth-model")
+    proc = load_pretrained(AutoImageProcessor, model_dir, "--depth-model")
+    model = load_pretrained(AutoModelForDepthEstimation, model_dir, "--depth-model").to(device).eval()
     pil = Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8))
     inputs = proc(images=pil, return_tensors="pt").to(device)
     with torch.no_grad():

@@ -90,6 +90,21 @@ def clean_mask(mask: np.ndarray) -> np.ndarray:
     return (m > 0) | holes
 
 
+class ModelLoadError(RuntimeError):
+    """A local model folder could not be loaded (one line: which folder and why)."""
+
+
+def load_pretrained(loader, path: Path, what: str):
+    """``loader.from_pretrained(path, local_files_only=True)`` with any failure turned into :class:`ModelLoadError`."""
+    try:
+        return loader.from_pretrained(str(path), local_files_only=True)
+    except ImportError:
+        raise
+    except Exception as e:  # transformers raises OSError, ValueError, KeyError, TypeError ... for bad folders
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+        raise ModelLoadError(f"{what} {path}: cannot load ({first})") from None
+
+
 def grounded_sam_mask(image: np.ndarray, prompt: str, dino_dir: Path, sam_dir: Path, *,
                       exclude: np.ndarray | None = None, box_threshold: float = 0.3, text_threshold: float = 0.25,
                       device: str = "cpu") -> tuple[np.ndarray, dict]:
@@ -105,13 +120,18 @@ def grounded_sam_mask(image: np.ndarray, prompt: str, dino_dir: Path, sam_dir: P
     pil = Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8))
     h, w = image.shape[:2]
     text = prompt.strip().lower().rstrip(".") + "."
-    dino_proc = AutoProcessor.from_pretrained(str(dino_dir), local_files_only=True)
-    dino = AutoModelForZeroShotObjectDetection.from_pretrained(str(dino_dir), local_files_only=True).to(device).eval()
+    dino_proc = load_pretrained(AutoProcessor, dino_dir, "--dino-model")
+    dino = load_pretrained(AutoModelForZeroShotObjectDetection, dino_dir, "--dino-model").to(device).eval()
     inputs = dino_proc(images=pil, text=text, return_tensors="pt").to(device)
     with torch.no_grad():
         out = dino(**inputs)
-    # best box by max token logit, in normalized cxcywh -> pixels
-    logits = out.logits[0].sigmoid()  # (queries, tokens)
+    # best box by its max logit over the prompt's own tokens (not [CLS] / [SEP] / "." / padding)
+    ids = inputs["input_ids"][0]
+    special = set(getattr(dino_proc.tokenizer, "all_special_ids", [])) | set(dino_proc.tokenizer.convert_tokens_to_ids(["."]))
+    word = torch.tensor([int(i) not in special for i in ids.tolist()], dtype=torch.bool)
+    logits = out.logits[0, :, : len(ids)].sigmoid()  # (queries, prompt tokens)
+    if word.any():
+        logits = logits[:, word.to(logits.device)]
     scores = logits.max(dim=-1).values
     best = int(scores.argmax())
     cxcywh = out.pred_boxes[0, best].float().cpu().numpy()
@@ -122,8 +142,8 @@ def grounded_sam_mask(image: np.ndarray, prompt: str, dino_dir: Path, sam_dir: P
     info = {"box": [round(float(b), 2) for b in box], "box_score": float(scores[best]),
             "below_threshold": bool(float(scores[best]) < box_threshold), "prompt": text}
 
-    sam_proc = SamProcessor.from_pretrained(str(sam_dir), local_files_only=True)
-    sam = SamModel.from_pretrained(str(sam_dir), local_files_only=True).to(device).eval()
+    sam_proc = load_pretrained(SamProcessor, sam_dir, "--sam-model")
+    sam = load_pretrained(SamModel, sam_dir, "--sam-model").to(device).eval()
     sam_in = sam_proc(images=pil, input_boxes=[[box]], return_tensors="pt").to(device)
     with torch.no_grad():
         sam_out = sam(**sam_in, multimask_output=False)

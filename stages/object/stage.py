@@ -98,7 +98,7 @@ def _caption(ctx: StageContext) -> tuple[str | None, list[str]]:
 # ---- mask -----------------------------------------------------------------------------------
 def object_mask(ctx: StageContext, p: ObjectParams, image: np.ndarray, human: np.ndarray | None,
                 object_word: str | None) -> tuple[np.ndarray, dict]:
-    from stages.object.masks import grabcut_mask, grounded_sam_mask, parse_bbox
+    from stages.object.masks import ModelLoadError, grabcut_mask, grounded_sam_mask, parse_bbox
 
     h, w = image.shape[:2]
     if p.mask is not None:
@@ -132,9 +132,8 @@ def object_mask(ctx: StageContext, p: ObjectParams, image: np.ndarray, human: np
                                         device=ctx.device)
         except ImportError as e:
             raise BackendUnavailable(f"init-object Grounded-SAM: {e}", hint="pip install 'tehor[diffusion]'") from None
-        except OSError as e:
-            raise BackendUnavailable(f"init-object Grounded-SAM: cannot load model ({str(e).splitlines()[0][:160]})",
-                                     hint="--dino-model/--sam-model must be save_pretrained folders") from None
+        except ModelLoadError as e:
+            raise BackendUnavailable(f"init-object {e}", hint="--dino-model/--sam-model must be transformers save_pretrained folders") from None
         if not m.any():
             raise StageFailed(f"init-object: Grounded-SAM found no '{prompt}' pixels; give --bbox or --mask instead")
         return m, {"mask_source": "grounded-sam", **info}
@@ -278,6 +277,7 @@ def _load_human(ctx: StageContext, contact: list[str], info: dict):
 def _depth_model_alignment(ctx, p, image, K, mask, sv, sf, R, t, s, human_depth):
     """Shift the pose along its viewing ray so the rendered visible depth matches the aligned depth map."""
     from stages.object.depth import align_depth, predict_depth
+    from stages.object.masks import ModelLoadError
     from stages.object.raster import render_mesh
 
     h, w = image.shape[:2]
@@ -285,8 +285,8 @@ def _depth_model_alignment(ctx, p, image, K, mask, sv, sf, R, t, s, human_depth)
         pred = predict_depth(image, Path(p.depth_model), device=ctx.device)
     except ImportError as e:
         raise BackendUnavailable(f"init-object --depth-model: {e}", hint="pip install 'tehor[diffusion]'") from None
-    except (OSError, ValueError) as e:
-        raise BackendUnavailable(f"init-object --depth-model {p.depth_model}: cannot load ({str(e).splitlines()[0][:160]})",
+    except ModelLoadError as e:
+        raise BackendUnavailable(f"init-object {e}",
                                  hint="give a save_pretrained folder of a transformers depth-estimation model") from None
     reference = human_depth.depth_map(K, w, h) if human_depth is not None else None
     depth, info = align_depth(pred, reference)
