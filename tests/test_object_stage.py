@@ -159,3 +159,15 @@ def test_bad_mesh_and_mask_files(tmp_path):
     (ws / "camera.json").unlink()
     r = _cli("init-object", ws, "--bbox", "40,40,150,150")
     assert r.exit_code == 2 and "camera.json" in r.output
+
+
+def test_large_mesh_is_kept_for_export_and_decimated_for_search(tmp_path):
+    ws, sc = _workspace(tmp_path)
+    big = trimesh.creation.icosphere(subdivisions=6)  # 81920 faces > the 50k view / 1.5k search budgets
+    save_mesh(big, tmp_path / "big.ply")
+    write_mask(tmp_path / "mask.png", sc.mask)
+    r = _cli("init-object", ws, "--mask", tmp_path / "mask.png", "--mesh", tmp_path / "big.ply", "--gaussians", 500,
+             "--refine-steps", 0, "--rotations", 64)
+    assert r.exit_code == 0, r.output
+    assert len(load_mesh(ws / "object/mesh.obj").faces) == 81920
+    assert json.loads((ws / "object/pose.json").read_text())["mask_iou"] > 0.5

@@ -18,6 +18,7 @@ from stages.core.mesh_io import sample_surface, surface_colors, vertex_colors
 from stages.object.pose import matrix_to_quat
 
 DEFAULT_N = 20_000
+VISIBILITY_MAX_FACES = 50_000
 
 
 def mesh_to_gaussians(mesh, n: int = DEFAULT_N, image: np.ndarray | None = None, K: np.ndarray | None = None,
@@ -100,9 +101,11 @@ def colors_from_image(mesh, points: np.ndarray, normals: np.ndarray, image: np.n
     Visible = facing the camera and the rasterized (flat, per-face) depth at the projected pixel is
     within 8% of the object size of the point's depth (and inside ``mask`` when given).  Hidden points get the median colour of the visible object pixels.
     """
+    from stages.core.mesh_io import cluster_decimate
     from stages.object.raster import project, render_mesh
 
     R, t, s = pose
+    mesh = cluster_decimate(mesh, VISIBILITY_MAX_FACES)  # the depth test needs no more detail
     h, w = image.shape[:2]
     cam = s * points @ np.asarray(R).T + t
     verts_cam = s * np.asarray(mesh.vertices) @ np.asarray(R).T + t

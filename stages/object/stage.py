@@ -25,7 +25,8 @@ MASK_OUT = "masks/object.png"
 GAUSSIANS_OUT = "object/gaussians.ply"
 POSE_OUT = "object/pose.json"
 PREVIEW_OUT = "object/preview.png"
-SEARCH_MAX_FACES = 1500
+SEARCH_MAX_FACES = 1500  # rotation search and refinement silhouettes
+VIEW_MAX_FACES = 50_000  # full-size silhouette and preview; the exported mesh keeps every face
 
 
 @dataclass
@@ -215,6 +216,7 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     size_m = p.size_m if p.size_m is not None else size_for_object(object_word)
     info["size_source"] = "--size-m" if p.size_m is not None else f"table:{object_word or 'default'}"
     search_mesh = cluster_decimate(canon, SEARCH_MAX_FACES)
+    view_mesh = cluster_decimate(canon, VIEW_MAX_FACES)  # for full-size silhouettes and the preview
     sv, sf = np.asarray(search_mesh.vertices, np.float64), np.asarray(search_mesh.faces)
     colors = vertex_colors(search_mesh)
     with ctx.task("object rotation search", total=p.rotations) as task:
@@ -249,14 +251,14 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
         R, t, s, ref_info = refine_pose_iou(gauss, R, t, s, mask, K, steps=p.refine_steps,
                                             fix_depth=depth_source != "size prior", mesh=(sv, sf))
         info["refine"] = ref_info
-    full_sil = silhouette(s * np.asarray(canon.vertices) @ R.T + t, np.asarray(canon.faces), K, w, h)
+    full_sil = silhouette(s * np.asarray(view_mesh.vertices) @ R.T + t, np.asarray(view_mesh.faces), K, w, h)
     info["mask_iou"] = round(mask_iou(full_sil, mask), 4)
     ctx.log.info("object pose: iou %.3f, depth %.3f m, size %.3f m (%s)", info["mask_iou"], t[2], s, depth_source)
 
     _write_gaussians(ctx, gauss)
     save_object_pose(ctx.output(POSE_OUT), R, t, s, source=backend, depth_source=depth_source,
                      mask_iou=info["mask_iou"], mesh=mesh_rel)
-    ctx.write_image(PREVIEW_OUT, preview_image(image, canon, R, t, s, K, mask))
+    ctx.write_image(PREVIEW_OUT, preview_image(image, view_mesh, R, t, s, K, mask))
     del torch
     return StageResult(backend=backend, info=info)
 
