@@ -69,6 +69,36 @@ def test_cpu_matches_torch_60k():
     _assert_same(ref, fast)
 
 
+def test_cpu_projection_matches_torch_projection():
+    from stages.core.camera import Camera, look_at
+    from stages.core.render import compute_filter_3d
+    from stages.core.render.project import project
+    from stages.core.render.raster_cpu import project_cpu
+
+    g = random_scene(3000, seed=5, dtype=torch.float32, log_scale=math.log(0.03), spread=3.0)  # some beyond the FoV clamp
+    g.means[:40, 2] = 0.005  # in front of the camera but behind the near plane
+    g.log_scales[40:60] = -30.0  # degenerate
+    vm = look_at((0.4, -0.3, 0.2), (0.0, 0.1, 2.5))
+    cam = Camera(70.0, 64.0, 30.0, 21.0, 61, 43, viewmat=vm)
+    f3d = compute_filter_3d(g.means, [cam, Camera(100.0, 100.0, 30.0, 21.0, 61, 43)])
+    for mip in (True, False):
+        for filt in (None, f3d):
+            ga, gb = requires_grad(g), requires_grad(g)
+            a = project(ga, vm, cam.K, 61, 43, filter_3d=filt, mip_2d=mip)
+            b = project_cpu(gb, vm, cam.K, 61, 43, filter_3d=filt, mip_2d=mip)
+            assert torch.equal(a.visible, b.visible) and 0 < int(a.visible.sum()) < 3000
+            v = a.visible
+            for k in ("means2d", "conics", "opacities", "depths", "extents", "features"):
+                x, y = getattr(a, k)[v], getattr(b, k)[v]
+                assert ((x - y).abs() / (y.abs() + 1.0)).max() < 1e-5, k
+            gen = torch.Generator().manual_seed(2)
+            ws = [torch.randn(t.shape, generator=gen) * v.view(-1, *([1] * (t.dim() - 1))) for t in (a.means2d, a.conics, a.opacities, a.features)]
+            for s in (a, b):
+                sum((t * w).sum() for t, w in zip((s.means2d, s.conics, s.opacities, s.features), ws, strict=True)).backward()
+            for k, ref in grads(ga).items():
+                assert rel_err(grads(gb)[k], ref) < 1e-4, (k, mip, filt is None)
+
+
 def test_cpu_edge_cases():
     # 1x1 image, empty input, all behind the camera, degenerate scales
     g = random_scene(50, seed=4, dtype=torch.float32, log_scale=math.log(0.2), spread=1.0)

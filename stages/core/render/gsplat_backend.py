@@ -48,7 +48,7 @@ def gsplat_arguments(g: Gaussians, viewmat, K, width, height, groups, n_groups, 
     opac = torch.sigmoid(g.opacity_logits)
     if filter_3d is not None:
         f = filter_3d.to(dtype=dtype, device=dev)[:, None]
-        opac = opac * torch.sqrt(torch.prod(s2 / (s2 + f), dim=-1))
+        opac = opac * torch.exp((g.log_scales - 0.5 * torch.log(s2 + f)).sum(-1))
         s2 = s2 + f
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     dirs = g.means + R.T @ t  # means - camera centre (camera centre = -R^T t)

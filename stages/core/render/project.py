@@ -152,7 +152,8 @@ def project(
     if filter_3d is not None:
         f = filter_3d.to(dtype=dtype, device=dev)[:, None]
         s2_f = s2 + f
-        opac = opac * torch.sqrt(torch.prod(s2 / s2_f, dim=-1))
+        # sqrt(prod s^2 / prod(s^2 + f)) in log form: finite gradients even for degenerate scales
+        opac = opac * torch.exp((g.log_scales - 0.5 * torch.log(s2_f)).sum(-1))
         s2 = s2_f
 
     # EWA: Jacobian of the perspective projection at the (FoV-clamped) mean, as in gsplat.

@@ -1,10 +1,12 @@
-"""The ``cpu`` backend: tiled C++/OpenMP compositing (``csrc/raster.cpp``) with a hand-written backward.
+"""The ``cpu`` backend: fused C++ projection (``csrc/project.cpp``) and tiled C++/OpenMP compositing
+(``csrc/raster.cpp``), both with hand-written backward passes.
 
 The C++ source is compiled on first use with ``torch.utils.cpp_extension.load`` into
 ``$TEHOR_CACHE_DIR/torch_extensions`` (default ``~/.cache/tehor/torch_extensions``) and called
 through ctypes on contiguous float32 buffers (no torch headers, so the build takes seconds).
 The build is keyed by the CPU's instruction-set flags because it uses ``-march=native``.
-Projection stays in torch (autograd); only compositing and its backward are C++.
+Colours (SH) and the depth feature stay in torch; the torch backend (``project.py``,
+``raster_torch.py``) is the reference every kernel is tested against.
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ from pathlib import Path
 import torch
 
 from stages.base import BackendUnavailable
-from stages.core.render.project import Splats, pixel_ranges
+from stages.core.gaussians import Gaussians
+from stages.core.render.project import Splats, eval_sh_colors, pixel_ranges
 
-_SRC = Path(__file__).with_name("csrc") / "raster.cpp"
+_SRCS = [Path(__file__).with_name("csrc") / "raster.cpp", Path(__file__).with_name("csrc") / "project.cpp"]
 _CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-std=c++17"]
 _LOCK = threading.Lock()
 _LIB: ctypes.CDLL | None = None
@@ -37,6 +40,8 @@ _SIGNATURES = {
     "tehor_fill_tiles": (None, [_i, _p, _p, _i, _i, _p, _p]),
     "tehor_forward": (None, [_i, _i, _i, _p, _p, _p, _p, _p, _p, _p, _p, _p, _p, _i]),
     "tehor_backward": (None, [_i, _i, _i] + [_p] * 15 + [_i]),
+    "tehor_project_forward": (None, [_i] + [_p] * 7 + [_i, _i, ctypes.c_float, _i] + [_p] * 6 + [_i]),
+    "tehor_project_backward": (None, [_i] + [_p] * 7 + [_i, _i, ctypes.c_float, _i] + [_p] * 7 + [_i]),
 }
 
 
@@ -78,7 +83,7 @@ def _build() -> ctypes.CDLL:
     build_dir.mkdir(parents=True, exist_ok=True)
     path = load(
         name=name,
-        sources=[str(_SRC)],
+        sources=[str(p) for p in _SRCS],
         extra_cflags=_CFLAGS,
         extra_ldflags=["-fopenmp"],
         build_directory=str(build_dir),
@@ -175,3 +180,67 @@ def composite_cpu(splats: Splats, width: int, height: int) -> tuple[torch.Tensor
     rects = torch.cat([lo, hi], 1).to(torch.int32).contiguous()
     order = torch.argsort(splats.depths, stable=True).contiguous()
     return _CompositeCPU.apply(splats.means2d, splats.conics, splats.opacities, splats.features, rects, order, width, height)
+
+
+class _ProjectCPU(torch.autograd.Function):
+    """(means, quats, log_scales, logits) -> means2d (N,2), conics (N,3), opacities (N,) [+ no-grad
+    depths (N,), extents (N,2), visible (N,) bool]; see ``project.project`` for the model."""
+
+    @staticmethod
+    def forward(ctx, means, quats, log_scales, logits, filter_3d, viewmat, K, width, height, near, mip_2d):
+        lib = load_extension()
+        ins = [t.detach().contiguous().float() for t in (means, quats, log_scales, logits)]
+        f3d = None if filter_3d is None else filter_3d.detach().contiguous().float()
+        cam = (viewmat.detach().contiguous().float(), K.detach().contiguous().float())
+        N = ins[0].shape[0]
+        means2d, conics, opac = torch.empty(N, 2), torch.empty(N, 3), torch.empty(N)
+        depth, ext, vis = torch.empty(N), torch.empty(N, 2), torch.empty(N, dtype=torch.uint8)
+        args = [N, *(_ptr(t) for t in ins), _ptr(f3d) if f3d is not None else None, _ptr(cam[0]), _ptr(cam[1]),
+                width, height, near, int(mip_2d)]
+        lib.tehor_project_forward(*args, *(_ptr(t) for t in (means2d, conics, opac, depth, ext, vis)),
+                                  torch.get_num_threads())
+        ctx.save_for_backward(*ins, *cam, *([f3d] if f3d is not None else []))
+        ctx.meta = (width, height, near, mip_2d, f3d is not None)
+        vis = vis.bool()
+        ctx.mark_non_differentiable(depth, ext, vis)
+        return means2d, conics, opac, depth, ext, vis
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_opac, _g_depth, _g_ext, _g_vis):
+        lib = load_extension()
+        width, height, near, mip_2d, has_f3d = ctx.meta
+        saved = ctx.saved_tensors
+        ins, cam = saved[:4], saved[4:6]
+        f3d = saved[6] if has_f3d else None
+        N = ins[0].shape[0]
+        grads_in = [torch.zeros(s) if gr is None else gr.contiguous().float()
+                    for gr, s in ((g_means2d, (N, 2)), (g_conics, (N, 3)), (g_opac, (N,)))]
+        outs = [torch.empty(N, 3), torch.empty(N, 4), torch.empty(N, 3), torch.empty(N)]
+        lib.tehor_project_backward(
+            N, *(_ptr(t) for t in ins), _ptr(f3d) if f3d is not None else None, _ptr(cam[0]), _ptr(cam[1]),
+            width, height, near, int(mip_2d), *(_ptr(t) for t in grads_in), *(_ptr(t) for t in outs),
+            torch.get_num_threads(),
+        )
+        return (*outs, None, None, None, None, None, None, None)
+
+
+def project_cpu(g: Gaussians, viewmat, K, width, height, groups=None, n_groups=0, filter_3d=None, mip_2d=True,
+                near=0.01) -> Splats:
+    """Same contract and values as :func:`stages.core.render.project.project` (float32 CPU)."""
+    means2d, conics, opac, depth, ext, vis = _ProjectCPU.apply(
+        g.means, g.quats, g.log_scales, g.opacity_logits, filter_3d, viewmat, K, width, height, float(near), mip_2d
+    )
+    viewmat = viewmat.to(torch.float32)
+    Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
+    z = g.means @ Rw[2] + tw[2]
+    z = torch.where(z > near, z, torch.ones_like(z))
+    if g.sh_rest is not None and g.sh_rest.shape[1] > 0:
+        dirs = g.means + Rw.T @ tw  # means - camera centre
+        color = eval_sh_colors(g.rgb, g.sh_rest, dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+    else:
+        color = g.rgb.clamp_min(0.0)
+    feats = [color, z[:, None]]
+    if n_groups > 0:
+        feats.append(torch.nn.functional.one_hot(groups.long(), n_groups).to(torch.float32))
+    return Splats(visible=vis, means2d=means2d, conics=conics, opacities=opac, depths=depth,
+                  features=torch.cat(feats, -1), extents=ext)

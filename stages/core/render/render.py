@@ -136,7 +136,12 @@ def render(
     if backend == "cpu" and (dev.type != "cpu" or dtype != torch.float32):
         raise ValueError(f"render backend 'cpu' needs float32 CPU tensors, got {dtype} on {dev}; use backend='torch'")
 
-    splats = project(gaussians, viewmat, K, width, height, groups, n_groups, filter_3d, mip_2d, near)
+    if backend == "cpu":
+        from stages.core.render.raster_cpu import project_cpu
+
+        splats = project_cpu(gaussians, viewmat, K, width, height, groups, n_groups, filter_3d, mip_2d, near)
+    else:
+        splats = project(gaussians, viewmat, K, width, height, groups, n_groups, filter_3d, mip_2d, near)
     feat, T = _composite(splats, width, height, backend)
     return finish(feat, T, background, n_groups, backend, splats.n_visible)
 
