@@ -182,3 +182,20 @@ def test_uncoloured_mesh_takes_colours_from_the_image():
     facing = cam[:, 2] < np.median(cam[:, 2])  # nearer half is mostly visible
     err = (g.rgb[facing] - truth.rgb[facing]).abs().mean()
     assert float(err) < 0.15
+
+
+def test_fitting_gaussians_to_mesh_views_recovers_colours():
+    from stages.object.fixture import asymmetric_mesh
+    from stages.object.object_gaussians import fit_gaussians_to_mesh, view_directions
+
+    d = view_directions(100)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
+    assert np.abs(d.mean(0)).max() < 0.02  # evenly spread
+    m = asymmetric_mesh()
+    truth = mesh_to_gaussians(m, n=1200)
+    gray = truth.map(lambda x: x.clone())
+    gray.rgb[:] = 0.5
+    fit, losses = fit_gaussians_to_mesh(gray, m, n_views=12, steps=24, size=32, lr=0.05)
+    assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:4])
+    assert float((fit.rgb - truth.rgb).abs().mean()) < 0.6 * float((gray.rgb - truth.rgb).abs().mean())
+    torch.testing.assert_close(fit.means, truth.means)

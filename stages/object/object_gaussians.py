@@ -124,3 +124,68 @@ def colors_from_image(mesh, points: np.ndarray, normals: np.ndarray, image: np.n
     colors = np.tile(np.asarray(fill, np.float32), (len(points), 1))
     colors[visible] = image[px[visible, 1], px[visible, 0]]
     return colors
+
+
+def view_directions(n: int) -> np.ndarray:
+    """``n`` unit vectors spread evenly over the sphere (Fibonacci lattice), (n, 3)."""
+    i = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (1.0 + 5 ** 0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def fit_gaussians_to_mesh(g: Gaussians, mesh, n_views: int = 360, steps: int | None = None, size: int = 64,
+                          lr: float = 0.01, distance: float = 2.0, fov_deg: float = 40.0, seed: int = 0,
+                          backend: str = "auto", progress=None) -> tuple[Gaussians, list[float]]:
+    """Optimize colours, opacities and scales of canonical Gaussians to match renders of the mesh (paper §S6.1).
+
+    Targets: the (flat, vertex-coloured) mesh rendered by :mod:`stages.object.raster` from ``n_views``
+    viewpoints spread uniformly on a sphere of radius ``distance`` (the paper uses 360), on white.
+    Each Adam step renders one view with ``stages.core.render`` and takes L1 on colour + 0.5 L1 on
+    alpha.  Means stay on the surface (not optimized).  Returns (new Gaussians, per-step losses).
+    """
+    from stages.core.camera import look_at
+    from stages.core.render import render
+    from stages.object.raster import render_mesh
+
+    steps = n_views if steps is None else steps
+    f = 0.5 * size / math.tan(math.radians(fov_deg) / 2)
+    K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    Kt = torch.tensor(K, dtype=torch.float32)
+    verts = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces)
+    colors = vertex_colors(mesh)
+    dirs = view_directions(n_views)
+    views = []
+    for d in dirs:
+        M = look_at(torch.tensor(d * distance, dtype=torch.float32), torch.zeros(3)).double().numpy()
+        cam = verts @ M[:3, :3].T + M[:3, 3]
+        r = render_mesh(cam, faces, K, size, size, vertex_colors=colors, background=1.0)
+        views.append((torch.tensor(M, dtype=torch.float32), torch.from_numpy(r.rgb), torch.from_numpy(r.alpha.astype(np.float32))))
+    params = {
+        "rgb": g.rgb.detach().clone().requires_grad_(True),
+        "opacity_logits": g.opacity_logits.detach().clone().requires_grad_(True),
+        "log_scales": g.log_scales.detach().clone().requires_grad_(True),
+    }
+    opt = torch.optim.Adam([{"params": [params["rgb"]], "lr": lr}, {"params": [params["opacity_logits"]], "lr": 5 * lr},
+                            {"params": [params["log_scales"]], "lr": 0.5 * lr}])
+    order = np.random.default_rng(seed).permutation(max(steps, n_views))[:steps] % n_views
+    white = torch.ones(3)
+    losses = []
+    for k in order:
+        viewmat, target_rgb, target_alpha = views[int(k)]
+        cur = Gaussians(g.means.detach(), g.quats.detach(), params["log_scales"], params["opacity_logits"], params["rgb"])
+        out = render(cur, viewmat, Kt, size, size, background=white, backend=backend)
+        loss = (out.rgb - target_rgb).abs().mean() + 0.5 * (out.alpha - target_alpha).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            params["rgb"].clamp_(0.0, 1.0)
+        losses.append(float(loss.detach()))
+        if progress is not None:
+            progress(1)
+    fitted = Gaussians(g.means.detach(), g.quats.detach(), params["log_scales"].detach(), params["opacity_logits"].detach(),
+                       params["rgb"].detach())
+    return fitted, losses

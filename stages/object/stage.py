@@ -47,6 +47,8 @@ class ObjectParams:
     refine_steps: int = 10
     n_gaussians: int = 20_000
     placement: str = "area"  # area | vertices
+    fit_views: int = 0  # > 0: fit Gaussian colours/opacities/scales to mesh renders from this many views (paper: 360)
+    fit_size: int = 64  # render size of those views
     seed: int = 0
 
 
@@ -76,6 +78,8 @@ def _validate(p: ObjectParams) -> None:
         raise UsageError(f"init-object --rotations {p.rotations}: use at least 64 candidates")
     if p.n_gaussians < 100:
         raise UsageError(f"init-object --gaussians {p.n_gaussians}: use at least 100")
+    if p.fit_views < 0 or p.fit_size < 16:
+        raise UsageError("init-object: --fit-views must be >= 0 and --fit-size >= 16")
     if p.placement not in ("area", "vertices"):
         raise UsageError(f"init-object --placement {p.placement}: choose area or vertices")
     for flag, d in (("--dino-model", p.dino_model), ("--sam-model", p.sam_model), ("--depth-model", p.depth_model)):
@@ -243,6 +247,14 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     # ---- object Gaussians (canonical), coloured from the mesh or the image's visible pixels
     gauss = mesh_to_gaussians(canon, n=p.n_gaussians, image=image, K=K, pose=(R, t, s), mask=mask,
                               placement=p.placement, seed=p.seed)
+
+    if p.fit_views > 0:
+        from stages.object.object_gaussians import fit_gaussians_to_mesh
+
+        with ctx.task(f"fitting Gaussians to {p.fit_views} mesh views", total=p.fit_views) as task:
+            gauss, fit_losses = fit_gaussians_to_mesh(gauss, view_mesh, n_views=p.fit_views, size=p.fit_size,
+                                                      seed=p.seed, progress=task.advance)
+        info["fit"] = {"views": p.fit_views, "loss_first": round(fit_losses[0], 4), "loss_last": round(fit_losses[-1], 4)}
 
     # ---- refinement through the Gaussian renderer (mask IoU)
     if p.refine_steps > 0:

@@ -31,6 +31,8 @@ def register(app: typer.Typer) -> None:
         refine_steps: int = typer.Option(10, "--refine-steps", help="mask-IoU refinement steps through the renderer"),
         gaussians: int = typer.Option(20000, "--gaussians", help="number of object Gaussians"),
         placement: str = typer.Option("area", "--placement", help="area (surface samples) | vertices (paper)"),
+        fit_views: int = typer.Option(0, "--fit-views", help="fit the Gaussians to renders of the mesh from N views (paper: 360; slow on CPU)"),
+        fit_size: int = typer.Option(64, "--fit-size", help="render size of the --fit-views views"),
         seed: int = typer.Option(0, "--seed"),
         force: bool = Force,
         dry_run: bool = DryRun,
@@ -44,6 +46,6 @@ def register(app: typer.Typer) -> None:
             backend=backend, mask=as_path(mask), bbox=bbox, dino_model=as_path(dino_model), sam_model=as_path(sam_model),
             prompt=prompt, mesh=as_path(mesh), primitive=primitive, command=command, command_timeout_s=command_timeout,
             size_m=size_m, depth_model=as_path(depth_model), rotations=rotations, refine_steps=refine_steps,
-            n_gaussians=gaussians, placement=placement, seed=seed,
+            n_gaussians=gaussians, placement=placement, fit_views=fit_views, fit_size=fit_size, seed=seed,
         )
         run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))
