@@ -49,7 +49,7 @@ def test_demo_end_to_end_small(tmp_path):
         pytest.skip(f"stages not in this checkout yet: {', '.join(missing)}")
     from tehor_cli.commands.demo import demo_scene
 
-    run = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, steps=20)
+    run = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, steps=5)
     assert set(run.seconds) >= {"caption", "init-human", "init-object", "inpaint-bg", "optimize", "to-mesh", "evaluate"}
     for col in (run.before, run.after):
         assert col is not None
@@ -57,4 +57,9 @@ def test_demo_end_to_end_small(tmp_path):
         assert col["contact_f1"] is not None
     saved = json.loads((run.ws / "demo_metrics.json").read_text())
     assert saved["before"]["cd_object_cm"] == pytest.approx(run.before["cd_object_cm"])
-    assert (run.ws / "eval.json").is_file()
+    # the demo's "after" column and the evaluate stage agree (same metrics, same root alignment)
+    ev = run.eval_json
+    assert ev is not None
+    for key in ("cd_human_cm", "cd_object_cm", "contact_f1"):
+        assert run.after[key] == pytest.approx(ev[key], rel=1e-6, abs=1e-9), key
+    assert run.after["collision_pct"] == pytest.approx(ev["collision_percent"], abs=1e-6)
