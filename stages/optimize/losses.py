@@ -1,0 +1,52 @@
+"""The loss terms of paper §3.3: L = w_rgb L_rgb + w_mask L_mask + w_appr L_appr + w_contact L_contact
++ w_coll L_collision (+ w_rel L_relation, the text relation prior)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from stages.core.geometry.contact import nearest_distance
+
+TERMS = ("rgb", "mask", "appr", "contact", "collision", "relation")
+CONTACT_TAU = 0.10  # metres (paper: τ = 10 cm)
+
+
+@dataclass
+class LossWeights:
+    rgb: float = 1.0
+    mask: float = 1.0
+    appr: float = 1.0
+    contact: float = 1.0
+    collision: float = 1.0
+    relation: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def recon_rgb(rendered: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """MSE between the front-view composite (H, W, 3) and the input image (H, W, 3)."""
+    return ((rendered - image) ** 2).mean()
+
+
+def recon_mask(group_alpha: torch.Tensor, human_mask: torch.Tensor, object_mask: torch.Tensor) -> torch.Tensor:
+    """MSE of the rendered human / object silhouettes (2, H, W) vs the masks (H, W) in {0, 1}."""
+    return ((group_alpha[0] - human_mask) ** 2).mean() + ((group_alpha[1] - object_mask) ** 2).mean()
+
+
+def contact_loss(human_points: torch.Tensor, object_points: torch.Tensor, tau: float = CONTACT_TAU) -> torch.Tensor:
+    """(1/|V_hc|) Σ d(v_h, V_o) · 1[d < τ]: human points (P, 3) of the contacting parts, object points (Q, 3)."""
+    if human_points.shape[0] == 0 or object_points.shape[0] == 0:
+        return human_points.sum() * 0.0
+    d = nearest_distance(human_points, object_points)
+    return (d * (d < tau).to(d.dtype)).sum() / human_points.shape[0]
+
+
+def contact_loss_reference(human_points: torch.Tensor, object_points: torch.Tensor, tau: float = CONTACT_TAU) -> torch.Tensor:
+    """Slow reference of :func:`contact_loss`: dense all-pairs min in torch."""
+    if human_points.shape[0] == 0 or object_points.shape[0] == 0:
+        return human_points.sum() * 0.0
+    d = ((human_points[:, None, :] - object_points[None]) ** 2).sum(-1).clamp_min(0).min(dim=1).values.sqrt()
+    return (d * (d < tau).to(d.dtype)).sum() / human_points.shape[0]

@@ -1,0 +1,133 @@
+"""The optimized state: body parameters, human and object Gaussian attributes, object pose.
+
+Parameter groups (Adam, each with its own learning rate):
+
+* ``object_pose``: 6D rotation, translation, log-scale of the object.
+* ``human_pose``: body pose θ (per-bone axis-angle), global orientation, translation, shape β
+  (Anny phenotypes, clamped to the model's bounds after each step).
+* ``gaussians``: human (canonical offsets, rotations, log-scales, opacity logits, colours) and
+  object (canonical means, rotations, log-scales, opacity logits, colours) attributes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from stages.core.body.human_gaussians import HumanGaussians
+from stages.core.body.model import BodyModel
+from stages.core.body.params import BodyOutput, BodyParams
+from stages.core.gaussians import Gaussians
+from stages.optimize.pose import ObjectPose, pose_gaussians, pose_points
+
+GROUPS = ("object_pose", "human_pose", "gaussians")
+HUMAN_ATTRS = ("offsets", "quats", "log_scales", "opacity_logits", "rgb")
+OBJECT_ATTRS = ("means", "quats", "log_scales", "opacity_logits", "rgb")
+
+
+@dataclass
+class SceneForward:
+    """One evaluation: body output, posed human / object Gaussians and object pose (R, t, s)."""
+
+    body: BodyOutput
+    human: Gaussians
+    object: Gaussians
+    R: torch.Tensor
+    t: torch.Tensor
+    s: torch.Tensor
+
+    def all_gaussians(self) -> tuple[Gaussians, torch.Tensor]:
+        """Human then object Gaussians, and their group ids (N,) (0 = human, 1 = object)."""
+        groups = torch.cat([torch.zeros(len(self.human), dtype=torch.long),
+                            torch.ones(len(self.object), dtype=torch.long)]).to(self.human.device)
+        return Gaussians.cat([self.human, self.object]), groups
+
+
+class Scene:
+    """Leaf tensors for everything the optimizer changes, and the function from them to world Gaussians."""
+
+    def __init__(self, body: BodyModel, params: BodyParams, human: HumanGaussians, object_canonical: Gaussians,
+                 R, t, s, object_vertices: torch.Tensor | None = None, object_faces: torch.Tensor | None = None):
+        self.body = body
+        self.params = params.clone().requires_grad_(True)
+        self.human = human
+        for k in HUMAN_ATTRS:
+            setattr(human, k, getattr(human, k).detach().clone().float().requires_grad_(True))
+        self.object = object_canonical.map(lambda x: x.detach().clone().float())
+        for k in OBJECT_ATTRS:
+            setattr(self.object, k, getattr(self.object, k).requires_grad_(True))
+        self.pose = ObjectPose(R, t, s).requires_grad_(True)
+        self.object_vertices = object_vertices  # canonical mesh (V, 3) for collision, or None
+        self.object_faces = object_faces
+        self.frozen: set[str] = set()
+        self._cache: dict[str, object] = {}
+
+    def freeze(self, groups: set[str]) -> None:
+        """Stop gradients for ``groups`` (learning rate 0); frozen human parts are evaluated once and cached."""
+        self.frozen = set(groups)
+        for g, tensors in self.groups().items():
+            for t in tensors:
+                t.requires_grad_(g not in self.frozen)
+        self._cache.clear()
+
+    # ---- parameters -------------------------------------------------------------------
+    def groups(self) -> dict[str, list[torch.Tensor]]:
+        p = self.params
+        return {
+            "object_pose": [self.pose.rot6d, self.pose.t, self.pose.log_s],
+            "human_pose": [p.pose, p.global_orient, p.transl, p.shape],
+            "gaussians": [getattr(self.human, k) for k in HUMAN_ATTRS] + [getattr(self.object, k) for k in OBJECT_ATTRS],
+        }
+
+    def named_tensors(self) -> dict[str, torch.Tensor]:
+        """Every leaf by a stable name (checkpoints, snapshots)."""
+        out = {f"pose.{k}": v for k, v in self.pose.tensors().items()}
+        out.update({f"body.{k}": v for k, v in self.params.tensors().items()})
+        out.update({f"human.{k}": getattr(self.human, k) for k in HUMAN_ATTRS})
+        out.update({f"object.{k}": getattr(self.object, k) for k in OBJECT_ATTRS})
+        return out
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {k: v.detach().clone() for k, v in self.named_tensors().items()}
+
+    @torch.no_grad()
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Copy values into the leaves in place (keeps the optimizer's references valid)."""
+        for k, v in self.named_tensors().items():
+            if k not in state or tuple(state[k].shape) != tuple(v.shape):
+                raise KeyError(k)
+            v.copy_(state[k])
+        self._cache.clear()
+
+    @torch.no_grad()
+    def project_constraints(self) -> None:
+        """Keep parameters valid after a step: shape within the model's bounds."""
+        bounds = getattr(self.body, "shape_bounds", None)
+        if bounds is not None:
+            self.params.shape.clamp_(bounds[0], bounds[1])
+
+    # ---- evaluation -------------------------------------------------------------------
+    def forward(self) -> SceneForward:
+        if "human_pose" in self.frozen:
+            if "body" not in self._cache:
+                with torch.no_grad():
+                    self._cache["body"] = self.body.forward(self.params)
+            out = self._cache["body"]
+        else:
+            out = self.body.forward(self.params)
+        if "human_pose" in self.frozen and "gaussians" in self.frozen:
+            if "human" not in self._cache:
+                with torch.no_grad():
+                    self._cache["human"] = self.human.posed(self.params, out)
+            human = self._cache["human"]
+        else:
+            human = self.human.posed(self.params, out)
+        R, t, s = self.pose.R(), self.pose.t, self.pose.s()
+        return SceneForward(out, human, pose_gaussians(self.object, R, t, s), R, t, s)
+
+    def object_points(self, fwd: SceneForward) -> torch.Tensor:
+        """World object points (Q, 3) for collision: posed mesh vertices, else Gaussian centres."""
+        if self.object_vertices is not None:
+            return pose_points(self.object_vertices, fwd.R, fwd.t, fwd.s)
+        return fwd.object.means

@@ -1,0 +1,451 @@
+"""`tehor optimize`: text-guided human–object optimization (paper §3.3, §S6.2).
+
+Reads the init stages' files, optimizes body pose/shape, object pose (6D rotation, translation,
+log-scale) and both Gaussian sets for N steps with
+L = w_rgb L_rgb + w_mask L_mask + w_appr L_appr + w_contact L_contact + w_coll L_collision
+(+ w_rel L_relation with ``--relation on``), and writes ``optimize/``: posed ``human.ply``,
+``object.ply``, ``body.npz``, ``object_pose.json``, ``losses.csv``, ``losses.png``,
+``renders/`` (front before/after, 4 novel views), ``turntable.gif``, ``checkpoint.pt``.
+
+Backends (the text guidance of L_appr): ``sds`` (Stable Diffusion via diffusers, ``--sd-model``),
+``clip`` (``--clip-model``), ``none``; ``auto`` picks sds when an SD model is given (or the
+default id is in the local HF cache), else clip when a CLIP model is given, else none and says
+so once.
+
+Learning rates: the paper's (1e-2 object pose, 1e-4 human pose/shape, 1e-4 Gaussians) are
+available as ``--paper-lrs``.  The defaults raise the human pose/shape rate to 1e-3 and keep
+the others: with 1e-4, 200 Adam steps move a joint by at most ~1° and the root by ~2 cm, too
+little to correct the embedded (keypoint-fitted) body; the synthetic checks in
+tests/test_optimize_synthetic.py pass with both presets (the object pose carries them).
+
+Resume: every ``--checkpoint-every`` steps and on Ctrl-C the state is saved to
+``.tehor-resume/optimize.pt`` in the workspace (scratch, outside the atomic outputs);
+``--resume`` continues from it (or from a finished run's ``optimize/checkpoint.pt`` when more
+steps are asked) bit-exactly on CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stages.base import BackendUnavailable, Stage, StageContext, StageFailed, StageResult, UsageError
+from stages.optimize.loop import OptimConfig, Optimization, Targets
+from stages.optimize.losses import LossWeights
+
+INPUTS = ("input.png", "camera.json", "caption.json", "masks/human.png", "masks/object.png", "human/body.npz",
+          "human/gaussians.ply", "human/binding.npz", "object/gaussians.ply", "object/pose.json", "background.png")
+OUTPUTS = ("optimize/human.ply", "optimize/object.ply", "optimize/body.npz", "optimize/object_pose.json",
+           "optimize/losses.csv", "optimize/losses.png", "optimize/renders/front_before.png",
+           "optimize/renders/front_after.png", "optimize/turntable.gif", "optimize/checkpoint.pt")
+MESH_CANDIDATES = ("object/mesh.obj", "object/mesh.glb")
+RESUME_FILE = ".tehor-resume/optimize.pt"
+PAPER_LRS = {"lr_object_pose": 1e-2, "lr_human_pose": 1e-4, "lr_gaussians": 1e-4}
+NOVEL_AZIMUTHS = (90.0, 180.0, 270.0)
+# params that may differ between an interrupted run and its --resume
+RESUME_FREE = ("steps", "resume", "checkpoint_every")
+
+
+@dataclass
+class OptimizeParams:
+    backend: str = "auto"  # guidance: auto | none | sds | clip
+    sd_model: str | None = None
+    clip_model: str | None = None
+    steps: int = 200
+    lr_object_pose: float = 1e-2
+    lr_human_pose: float = 1e-3
+    lr_gaussians: float = 1e-4
+    lr_decay: float = 0.1  # final / initial learning rate (exponential decay)
+    paper_lrs: bool = False
+    w_rgb: float = 1.0
+    w_mask: float = 1.0
+    w_appr: float = 1.0
+    w_contact: float = 1.0
+    w_collision: float = 1.0
+    w_relation: float = 1.0
+    relation: str = "off"  # on | off
+    tau: float = 0.10
+    guidance_scale: float = 15.0
+    t_min: float = 0.02
+    t_max: float = 0.98
+    grad_clip: float = 1.0
+    upper_body_prob: float = 0.5
+    resolution: int | None = None  # longer side of the front view; default 256 on CPU, 512 on CUDA
+    renderer: str = "auto"  # auto | cpu | torch | gsplat
+    seed: int = 0
+    sdf_every: int = 10
+    checkpoint_every: int = 50
+    resume: bool = False
+    smplx_dir: str | None = None
+    turntable_frames: int = 24
+
+
+def _hf_cached(model_id: str) -> bool:
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:
+        return False
+    try:
+        hit = try_to_load_from_cache(model_id, "model_index.json")
+    except Exception:  # invalid ids etc.
+        return False
+    return isinstance(hit, str)
+
+
+def resolve_backend(p: OptimizeParams, ws: Path) -> str:
+    if p.backend != "auto":
+        return p.backend
+    if p.sd_model:
+        return "sds"
+    from stages.core.guidance.base import DEFAULT_SD_MODEL
+
+    if _hf_cached(DEFAULT_SD_MODEL):
+        return "sds"
+    return "clip" if p.clip_model else "none"
+
+
+def dynamic_inputs(p: OptimizeParams, ws: Path) -> list[str]:
+    return [m for m in MESH_CANDIDATES if (Path(ws) / m).is_file()][:1]
+
+
+def _validate(p: OptimizeParams) -> None:
+    if p.backend not in ("auto", "none", "sds", "clip"):
+        raise UsageError(f"optimize --guidance {p.backend}: choose auto, none, sds or clip")
+    if p.steps < 1:
+        raise UsageError(f"optimize --steps {p.steps}: must be >= 1")
+    for name in ("lr_object_pose", "lr_human_pose", "lr_gaussians"):
+        if not getattr(p, name) >= 0:
+            raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: must be >= 0")
+    if not 0 < p.lr_decay <= 1:
+        raise UsageError(f"optimize --lr-decay {p.lr_decay}: must be in (0, 1]")
+    for name in ("w_rgb", "w_mask", "w_appr", "w_contact", "w_collision", "w_relation"):
+        if not getattr(p, name) >= 0:
+            raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
+    if p.relation not in ("on", "off"):
+        raise UsageError(f"optimize --relation {p.relation}: choose on or off")
+    if p.resolution is not None and not 16 <= p.resolution <= 4096:
+        raise UsageError(f"optimize --resolution {p.resolution}: choose 16..4096")
+    if p.renderer not in ("auto", "cpu", "torch", "gsplat"):
+        raise UsageError(f"optimize --renderer {p.renderer}: choose auto, cpu, torch or gsplat")
+    if not 0 <= p.t_min <= p.t_max <= 1:
+        raise UsageError(f"optimize --t-min/--t-max {p.t_min}/{p.t_max}: need 0 <= min <= max <= 1")
+    if not 0 <= p.upper_body_prob <= 1:
+        raise UsageError(f"optimize --upper-body-prob {p.upper_body_prob}: must be in [0, 1]")
+    if p.sdf_every < 1 or p.checkpoint_every < 0 or p.turntable_frames < 2:
+        raise UsageError("optimize: --sdf-every >= 1, --checkpoint-every >= 0, --turntable-frames >= 2")
+
+
+def effective_lrs(p: OptimizeParams) -> dict[str, float]:
+    if p.paper_lrs:
+        return dict(PAPER_LRS)
+    return {k: getattr(p, k) for k in PAPER_LRS}
+
+
+# ---- inputs -------------------------------------------------------------------------------
+
+def _resize(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    if img.shape[1] == w and img.shape[0] == h:
+        return img.astype(np.float32)
+    return cv2.resize(img.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+
+
+@dataclass
+class Loaded:
+    scene: object
+    targets: Targets
+    caption: dict
+    camera: object
+    canon_bounds: tuple[torch.Tensor, torch.Tensor] | None
+
+
+def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded:
+    from stages.core.body import load_body_model
+    from stages.core.body.human_gaussians import HumanGaussians
+    from stages.core.body.params import BodyParams
+    from stages.core.camera import Camera
+    from stages.core.ply import read_ply
+    from stages.object.pose import PoseFileError, load_object_pose
+    from stages.optimize.scene import Scene
+
+    caption = ctx.read_json("caption.json")
+    if not isinstance(caption, dict):
+        raise UsageError(f"{ctx.ws / 'caption.json'}: expected a JSON object; rerun `tehor caption`")
+    try:
+        cam = Camera.load(ctx.input("camera.json"))
+    except (KeyError, ValueError, TypeError) as e:
+        raise UsageError(f"{ctx.ws / 'camera.json'}: needs fx fy cx cy width height ({e})") from None
+    image = ctx.read_image("input.png")
+    if image.shape[:2] != (cam.height, cam.width):
+        raise UsageError(f"{ctx.ws / 'camera.json'} is for {cam.width}x{cam.height} but input.png is "
+                         f"{image.shape[1]}x{image.shape[0]}; rerun `tehor caption IMAGE`")
+    k = resolution / max(cam.width, cam.height)
+    W, H = max(1, round(cam.width * k)), max(1, round(cam.height * k))
+    cam_s = cam.scaled(W, H)
+    hm = ctx.read_mask("masks/human.png")
+    om = ctx.read_mask("masks/object.png")
+    bg = ctx.read_image("background.png")
+    for name, a in (("masks/human.png", hm), ("masks/object.png", om), ("background.png", bg)):
+        if a.shape[:2] != image.shape[:2]:
+            raise UsageError(f"{ctx.ws / name} is {a.shape[1]}x{a.shape[0]}, input.png {image.shape[1]}x{image.shape[0]}; "
+                             "rerun the stage that made it")
+    try:
+        params = BodyParams.load(ctx.input("human/body.npz"))
+    except ValueError as e:
+        raise UsageError(f"{e}; rerun `tehor init-human`") from None
+    try:
+        body = load_body_model(params.model, smplx_dir=p.smplx_dir)
+    except ValueError as e:
+        raise UsageError(f"{ctx.ws / 'human/body.npz'}: {e}") from None
+    try:
+        human = HumanGaussians.load(ctx.input("human/gaussians.ply"), ctx.input("human/binding.npz"), body)
+    except ValueError as e:
+        raise UsageError(f"{e}; rerun `tehor init-human`") from None
+    obj = read_ply(ctx.input("object/gaussians.ply"))
+    try:
+        R, t, s = load_object_pose(ctx.input("object/pose.json"))
+    except PoseFileError as e:
+        raise UsageError(f"{e}; rerun `tehor init-object`") from None
+    verts = faces = None
+    bounds = None
+    mesh_rel = dynamic_inputs(p, ctx.ws)
+    if mesh_rel:
+        from stages.core.mesh_io import MeshInvalid
+        from stages.core.mesh_io import load_mesh as load_object_mesh
+
+        try:
+            mesh = load_object_mesh(ctx.input(mesh_rel[0]))
+        except (MeshInvalid, ValueError) as e:
+            raise UsageError(f"{ctx.ws / mesh_rel[0]}: {e}; rerun `tehor init-object`") from None
+        verts = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32)
+        faces = torch.as_tensor(np.asarray(mesh.faces), dtype=torch.long)
+    if verts is not None:
+        bounds = (verts.min(0).values, verts.max(0).values)
+    else:
+        ctx.log.warning("optimize: no object/mesh.obj|glb — collision uses the object's Gaussian centres only")
+        bounds = (obj.means.min(0).values, obj.means.max(0).values)
+    scene = Scene(body, params, human, obj, R, t, s, verts, faces)
+    contact = caption.get("contact") or []
+    if not isinstance(contact, list):
+        raise UsageError(f"{ctx.ws / 'caption.json'}: 'contact' must be a list of body parts; rerun `tehor caption`")
+    novel = max(W, H)
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    targets = Targets(image=f(_resize(image, W, H)), human_mask=f(_resize(hm.astype(np.float32), W, H)),
+                      object_mask=f(_resize(om.astype(np.float32), W, H)), background=f(_resize(bg, W, H)),
+                      K=cam_s.K, novel_background=f(_resize(bg, novel, novel)),
+                      prompt=str(caption.get("holistic") or ""), contact_parts=[str(c) for c in contact])
+    return Loaded(scene, targets, caption, cam_s, bounds)
+
+
+# ---- extra terms ------------------------------------------------------------------------------
+
+def relation_term(relations: list[dict], bounds):
+    from stages.core.guidance import relations as rel
+
+    lo, hi = bounds
+
+    def term(loop: Optimization, fwd, step: int) -> torch.Tensor:
+        box = rel.object_box(lo, hi, fwd.R, fwd.t, fwd.s)
+        geom = rel.relation_geometry(loop.scene.body, fwd.body, box)
+        total, _ = rel.total_relation_loss(relations, geom)
+        return total
+
+    return term
+
+
+# ---- checkpoints ------------------------------------------------------------------------------
+
+def _atomic_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _compatible(ck: dict, p: OptimizeParams, backend: str) -> list[str]:
+    saved = ck.get("params", {})
+    now = {f.name: getattr(p, f.name) for f in fields(p)}
+    now["backend"] = backend
+    return [k for k in now if k not in RESUME_FREE and saved.get(k) != now[k]]
+
+
+def _load_resume(ctx: StageContext, p: OptimizeParams, backend: str) -> dict | None:
+    for path in (ctx.ws / RESUME_FILE, ctx.ws / "optimize/checkpoint.pt"):
+        if path.is_file():
+            try:
+                ck = torch.load(path, map_location="cpu", weights_only=False)
+            except Exception as e:  # corrupt / foreign file
+                raise UsageError(f"--resume: cannot read {path} ({type(e).__name__}); delete it and rerun without --resume") from None
+            diff = _compatible(ck, p, backend)
+            if diff:
+                raise UsageError(f"--resume: {path} was made with different settings ({', '.join(diff)}); "
+                                 "rerun with the same options or without --resume")
+            return ck
+    return None
+
+
+# ---- outputs ----------------------------------------------------------------------------------
+
+def _render_views(loop: Optimization, fwd, size: int, frames: int):
+    from stages.core.render import render
+    from stages.optimize.views import orbit_view
+
+    g, _ = fwd.all_gaussians()
+    pts = g.means.detach()
+    center = 0.5 * (pts.min(0).values + pts.max(0).values)
+    radius = float(center[2].abs().clamp(1.0, 4.0))  # orbit at about the input camera's distance
+    bg = loop.targets.novel_background
+    if bg.shape[0] != size:
+        bg = torch.nn.functional.interpolate(bg.permute(2, 0, 1)[None], size=(size, size), mode="area")[0].permute(1, 2, 0)
+
+    def shot(el, az):
+        v = orbit_view(center, radius, el, az, size)
+        return render(g, v.viewmat, v.K, size, size, background=bg, backend=loop.config.render_backend).rgb
+
+    novel = {f"novel_az{int(az):03d}": shot(10.0, az) for az in NOVEL_AZIMUTHS}
+    novel["novel_top"] = shot(30.0, 45.0)
+    turntable = [shot(10.0, 360.0 * i / frames) for i in range(frames)]
+    return novel, turntable
+
+
+def write_outputs(ctx: StageContext, loop: Optimization, before_rgb: torch.Tensor, p: OptimizeParams,
+                  ck: dict) -> dict:
+    from stages.core.ply import write_ply
+    from stages.object.pose import save_object_pose
+    from stages.optimize.outputs import plot_losses, to_numpy_image, write_gif, write_losses_csv
+
+    with torch.no_grad():
+        fwd = loop.scene.forward()
+        write_ply(ctx.output("optimize/human.ply"), fwd.human.detach())
+        write_ply(ctx.output("optimize/object.ply"), fwd.object.detach())
+        loop.scene.params.detach().save(ctx.output("optimize/body.npz"))
+        R, t, s = loop.scene.pose.numpy()
+        save_object_pose(ctx.output("optimize/object_pose.json"), R, t, s, source="tehor optimize")
+        front = loop._render_front(fwd)
+        ctx.write_image("optimize/renders/front_before.png", to_numpy_image(before_rgb))
+        ctx.write_image("optimize/renders/front_after.png", to_numpy_image(front.rgb))
+        size = min(512, max(loop.targets.width, loop.targets.height))
+        novel, turntable = _render_views(loop, fwd, size, p.turntable_frames)
+        for name, img in novel.items():
+            ctx.write_image(f"optimize/renders/{name}.png", to_numpy_image(img))
+        write_gif(ctx.output("optimize/turntable.gif"), [to_numpy_image(f) for f in turntable])
+    write_losses_csv(ctx.output("optimize/losses.csv"), loop.history)
+    ctx.write_image("optimize/losses.png", plot_losses(loop.history))
+    torch.save(ck, ctx.output("optimize/checkpoint.pt"))
+    return {"object_pose": {"R": R.tolist(), "t": t.tolist(), "s": s}}
+
+
+# ---- run ------------------------------------------------------------------------------------
+
+def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
+    _validate(p)
+    backend = resolve_backend(p, ctx.ws)
+    device = ctx.device if ctx.device in ("cpu", "cuda") else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise BackendUnavailable("optimize --device cuda: no CUDA device is available", hint="use --device cpu")
+    resolution = p.resolution or (512 if device == "cuda" else 256)
+    torch.manual_seed(p.seed)
+    loaded = load_inputs(ctx, p, resolution)
+    prompt = loaded.targets.prompt
+    note = None
+    if backend == "none":
+        note = "no text-guidance weights configured (--sd-model / --clip-model): running without L_appr"
+        ctx.log.warning("optimize: %s", note)
+    elif not prompt:
+        raise UsageError(f"{ctx.ws / 'caption.json'}: no 'holistic' prompt for --guidance {backend}; rerun `tehor caption`")
+    from stages.core.guidance import load_guidance
+
+    guidance = load_guidance(backend, prompt, sd_model=p.sd_model, clip_model=p.clip_model, device=device,
+                             guidance_scale=p.guidance_scale, t_range=(p.t_min, p.t_max), grad_clip=p.grad_clip)
+    lrs = effective_lrs(p)
+    weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
+                          contact=p.w_contact, collision=p.w_collision,
+                          relation=p.w_relation if p.relation == "on" else 0.0)
+    config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, sdf_every=p.sdf_every,
+                         upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
+                         render_backend=p.renderer, seed=p.seed, **lrs)
+    extra = {}
+    relations = loaded.caption.get("relations") or []
+    if p.relation == "on" and relations:
+        extra["relation"] = relation_term(relations, loaded.canon_bounds)
+    elif p.relation == "on":
+        ctx.log.info("optimize: --relation on but caption.json lists no relations; L_relation is 0")
+    loop = Optimization(loaded.scene, loaded.targets, config, guidance, extra_terms=extra, log=ctx.log)
+
+    params_record = {f.name: getattr(p, f.name) for f in fields(p)}
+    params_record["backend"] = backend
+    resumed_from = None
+    if p.resume:
+        ck = _load_resume(ctx, p, backend)
+        if ck is None:
+            ctx.log.info("optimize: --resume: no checkpoint in this workspace; starting at step 0")
+        else:
+            try:
+                loop.load_checkpoint(ck)
+            except (KeyError, ValueError) as e:
+                raise UsageError(f"--resume: the checkpoint does not match these inputs ({e}); rerun without --resume") from None
+            resumed_from = loop.step_index
+            ctx.log.info("optimize: resumed at step %d", resumed_from)
+
+    with torch.no_grad():
+        before = loop._render_front(loop.scene.forward()).rgb
+
+    def save_resume(ck: dict) -> None:
+        _atomic_save({**ck, "params": params_record}, ctx.ws / RESUME_FILE)
+
+    t0 = time.perf_counter()
+    with ctx.task("optimize", total=p.steps) as task:
+        if resumed_from:
+            task.advance(resumed_from)
+
+        def on_step(row: dict) -> None:
+            done = row["step"] + 1 - (resumed_from or 0)
+            it_s = done / max(1e-9, time.perf_counter() - t0)
+            fields_ = {k: row[k] for k in ("total", "rgb", "mask", "appr", "contact", "collision") if row.get(k)}
+            task.advance(1, **fields_, it_s=round(it_s, 2))
+
+        try:
+            loop.run(on_step=on_step, on_checkpoint=save_resume, checkpoint_every=p.checkpoint_every)
+        except KeyboardInterrupt:
+            ctx.log.warning("optimize: interrupted; state at step %d saved to %s — rerun with --resume to continue",
+                            loop.step_index, ctx.ws / RESUME_FILE)
+            raise
+    seconds = time.perf_counter() - t0
+    final = {**loop.checkpoint(), "params": params_record}
+    result = write_outputs(ctx, loop, before, p, final)
+    (ctx.ws / RESUME_FILE).unlink(missing_ok=True)
+    last = loop.history[-1] if loop.history else {}
+    if not all(math.isfinite(v) for v in last.values()):
+        raise StageFailed("optimize: the last step is not finite; see optimize/losses.csv")
+    info = {"steps": p.steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
+            "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
+            "final": {k: round(v, 6) for k, v in last.items() if k in ("total", "rgb", "mask", "appr", "contact",
+                                                                        "collision", "relation")},
+            "rollbacks": [e for e in loop.events if e["event"] == "rollback"], "seconds": round(seconds, 2),
+            "phase_seconds": {k: round(v, 3) for k, v in loop.phase_seconds().items()},
+            "resolution": [loaded.targets.width, loaded.targets.height], **result}
+    ctx.write_json("optimize/info.json", json.loads(json.dumps(info, default=str)))
+    return StageResult(backend=backend, info=info)
+
+
+STAGE = Stage(
+    name="optimize",
+    version="1",
+    inputs=INPUTS,
+    outputs=OUTPUTS,
+    params=OptimizeParams,
+    backends=("none", "sds", "clip"),
+    run=run,
+    optional_inputs=(),
+    resolve_backend=resolve_backend,
+    dynamic_inputs=dynamic_inputs,
+    summary="jointly optimize the human and object (recon + appearance + contact + collision)",
+)

@@ -1,0 +1,67 @@
+"""``tehor optimize WS``: text-guided joint optimization of the human and the object (paper §3.3, §S6.2)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from tehor_cli.options import Device, DryRun, Force, WorkspaceArg, as_path, device_choice
+from tehor_cli.runner import run_stage
+from tehor_cli.workspace import resolve_workspace
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("optimize")
+    def optimize(
+        workspace: Path = WorkspaceArg,
+        guidance: str = typer.Option("auto", "--guidance", help="auto | sds | clip | none (text guidance of L_appr)"),
+        sd_model: str = typer.Option(None, "--sd-model", help="Stable Diffusion folder (diffusers layout) or cached hub id "
+                                     "(default stabilityai/stable-diffusion-2-1-base when cached)"),
+        clip_model: Path = typer.Option(None, "--clip-model", help="CLIP model folder for --guidance clip"),
+        steps: int = typer.Option(200, "--steps", help="optimization steps N"),
+        lr_object_pose: float = typer.Option(1e-2, "--lr-object-pose", help="Adam lr of the object R, t, s"),
+        lr_human_pose: float = typer.Option(1e-3, "--lr-human-pose", help="Adam lr of body pose/shape/orient/transl"),
+        lr_gaussians: float = typer.Option(1e-4, "--lr-gaussians", help="Adam lr of the Gaussian attributes"),
+        lr_decay: float = typer.Option(0.1, "--lr-decay", help="final/initial lr ratio of the exponential decay"),
+        paper_lrs: bool = typer.Option(False, "--paper-lrs", help="use the paper's lrs (1e-2, 1e-4, 1e-4)"),
+        w_rgb: float = typer.Option(1.0, "--w-rgb", help="weight of the front-view RGB MSE"),
+        w_mask: float = typer.Option(1.0, "--w-mask", help="weight of the silhouette MSE"),
+        w_appr: float = typer.Option(1.0, "--w-appr", help="weight of L_appr (SDS / CLIP)"),
+        w_contact: float = typer.Option(1.0, "--w-contact", help="weight of L_contact"),
+        w_collision: float = typer.Option(1.0, "--w-collision", help="weight of L_collision"),
+        w_relation: float = typer.Option(1.0, "--w-relation", help="weight of L_relation (with --relation on)"),
+        relation: str = typer.Option("off", "--relation", help="on | off: text relation prior from caption.json"),
+        tau: float = typer.Option(0.10, "--tau", help="contact threshold τ (m)"),
+        guidance_scale: float = typer.Option(15.0, "--guidance-scale", help="classifier-free guidance scale (SDS)"),
+        t_min: float = typer.Option(0.02, "--t-min", help="smallest SDS noise level (fraction of T)"),
+        t_max: float = typer.Option(0.98, "--t-max", help="largest SDS noise level (fraction of T)"),
+        grad_clip: float = typer.Option(1.0, "--grad-clip", help="max L2 norm of the SDS latent gradient"),
+        upper_body_prob: float = typer.Option(0.5, "--upper-body-prob", help="share of upper-body novel views"),
+        resolution: int = typer.Option(None, "--resolution", help="front-view longer side (default 256 CPU, 512 CUDA)"),
+        renderer: str = typer.Option("auto", "--renderer", help="auto | cpu | torch | gsplat"),
+        seed: int = typer.Option(0, "--seed", help="random seed (views, SDS noise); CPU runs are bit-reproducible"),
+        sdf_every: int = typer.Option(10, "--sdf-every", help="rebuild the posed human's SDF every K steps"),
+        checkpoint_every: int = typer.Option(50, "--checkpoint-every", help="save a resume checkpoint every K steps (0: off)"),
+        resume: bool = typer.Option(False, "--resume", help="continue from the last checkpoint of this workspace"),
+        smplx_dir: Path = typer.Option(None, "--smplx-dir", help="SMPL-X model folder (for SMPL-X bodies)"),
+        turntable_frames: int = typer.Option(24, "--turntable-frames", help="frames of turntable.gif"),
+        force: bool = Force, dry_run: bool = DryRun, device: str = Device,
+    ) -> None:
+        """Optimize human pose/shape, object pose and both Gaussian sets: recon + appearance + contact + collision."""
+        from stages.optimize.stage import STAGE, OptimizeParams
+
+        ws = resolve_workspace(workspace)
+        clip = as_path(clip_model)
+        smplx = as_path(smplx_dir)
+        params = OptimizeParams(
+            backend=guidance, sd_model=sd_model, clip_model=None if clip is None else str(clip), steps=steps,
+            lr_object_pose=lr_object_pose, lr_human_pose=lr_human_pose, lr_gaussians=lr_gaussians, lr_decay=lr_decay,
+            paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
+            w_collision=w_collision, w_relation=w_relation, relation=relation, tau=tau,
+            guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
+            upper_body_prob=upper_body_prob, resolution=resolution, renderer=renderer, seed=seed,
+            sdf_every=sdf_every, checkpoint_every=checkpoint_every, resume=resume,
+            smplx_dir=None if smplx is None else str(smplx), turntable_frames=turntable_frames,
+        )
+        run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))

@@ -1,0 +1,199 @@
+"""Units of the optimize stage: 6D rotations, object posing, view sampling, contact loss (fast vs
+reference), NaN rollback, checkpoint/resume and seed reproducibility on a tiny synthetic scene."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stages.optimize.losses import LossWeights, contact_loss, contact_loss_reference
+from stages.optimize.pose import (
+    ObjectPose,
+    matrix_to_quat,
+    matrix_to_rotation_6d,
+    pose_gaussians,
+    rotation_6d_to_matrix,
+)
+from stages.optimize.views import ELEVATION_DEG, SCENE_RADIUS, UPPER_RADIUS, camera_position, sample_view
+
+
+def _random_rotation(seed: int) -> torch.Tensor:
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64))
+    return (q * torch.sign(torch.linalg.det(q))).float()
+
+
+def test_rotation_6d_round_trip_and_any_vector_is_a_rotation():
+    for seed in range(5):
+        R = _random_rotation(seed)
+        torch.testing.assert_close(rotation_6d_to_matrix(matrix_to_rotation_6d(R)), R, atol=1e-5, rtol=0)
+    d6 = torch.randn(50, 6, generator=torch.Generator().manual_seed(9))
+    R = rotation_6d_to_matrix(d6)
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3).expand(50, 3, 3), atol=1e-5, rtol=0)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(50), atol=1e-5)
+
+
+def test_matrix_to_quat_matches_rotation_and_gradients_flow():
+    from stages.core.body.rotations import quat_to_matrix
+
+    for seed in range(6):
+        R = _random_rotation(seed)
+        q = matrix_to_quat(R)
+        torch.testing.assert_close(quat_to_matrix(q[None])[0], R, atol=1e-5, rtol=0)
+    pose = ObjectPose(_random_rotation(1).numpy(), [0.1, 0.2, 2.0], 0.4).requires_grad_(True)
+    from stages.core.gaussians import Gaussians
+
+    g = Gaussians(torch.randn(10, 3), torch.nn.functional.normalize(torch.randn(10, 4), dim=1), torch.zeros(10, 3),
+                  torch.zeros(10), torch.rand(10, 3))
+    w = pose_gaussians(g, pose.R(), pose.t, pose.s())
+    torch.testing.assert_close(w.means, 0.4 * g.means @ pose.R().T + pose.t)
+    (w.means.sum() + w.quats.sum() + w.log_scales.sum()).backward()
+    assert all(torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0 for t in pose.tensors().values())
+    R, t, s = pose.numpy()
+    assert abs(s - 0.4) < 1e-6 and np.allclose(t, [0.1, 0.2, 2.0], atol=1e-6)
+
+
+def test_view_sampling_ranges():
+    g = torch.Generator().manual_seed(0)
+    center, spine = torch.tensor([0.0, 0.0, 3.0]), torch.tensor([0.1, -0.3, 3.0])
+    kinds = {"scene": 0, "upper": 0}
+    for _ in range(200):
+        v = sample_view(center, spine, 64, g)
+        kinds[v.kind] += 1
+        lo, hi = SCENE_RADIUS if v.kind == "scene" else UPPER_RADIUS
+        assert lo <= v.radius <= hi and ELEVATION_DEG[0] <= v.elevation <= ELEVATION_DEG[1]
+        assert -180 <= v.azimuth <= 180
+        c = center if v.kind == "scene" else spine
+        assert abs(float((camera_position(v.viewmat) - c).norm()) - v.radius) < 1e-4
+        # the centre projects to the image centre
+        pc = v.viewmat[:3, :3] @ c + v.viewmat[:3, 3]
+        uv = (v.K @ pc)[:2] / pc[2]
+        assert torch.allclose(uv, torch.tensor([32.0, 32.0]), atol=1e-3)
+    assert kinds["scene"] > 60 and kinds["upper"] > 60
+
+
+def test_contact_loss_matches_dense_reference_forward_and_grad():
+    gen = torch.Generator().manual_seed(3)
+    h = (torch.rand(300, 3, generator=gen) * 0.3).requires_grad_(True)
+    o = (torch.rand(500, 3, generator=gen) * 0.3 + 0.1).requires_grad_(True)
+    h2, o2 = h.detach().clone().requires_grad_(True), o.detach().clone().requires_grad_(True)
+    a, b = contact_loss(h, o, 0.1), contact_loss_reference(h2, o2, 0.1)
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+    a.backward()
+    b.backward()
+    torch.testing.assert_close(h.grad, h2.grad, atol=1e-6, rtol=1e-4)
+    torch.testing.assert_close(o.grad, o2.grad, atol=1e-6, rtol=1e-4)
+    # distances over tau do not count
+    far = contact_loss(torch.zeros(4, 3), torch.ones(4, 3), 0.1)
+    assert float(far) == 0.0
+
+
+def test_loss_plot_and_csv(tmp_path):
+    from stages.optimize.outputs import plot_losses, write_losses_csv
+
+    hist = [{"step": float(i), "total": 1.0 / (i + 1), "rgb": 0.1 * math.exp(-i / 5), "contact": 0.0} for i in range(20)]
+    img = plot_losses(hist)
+    assert img.dtype == np.uint8 and img.shape[2] == 3 and (img < 250).any()
+    text = write_losses_csv(tmp_path / "l.csv", hist).read_text().splitlines()
+    assert text[0] == "step,total,rgb,contact" and text[1].startswith("0,1,0.1,")
+
+
+# ---- the loop on a tiny synthetic scene -------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_ws(tmp_path_factory):
+    from stages.optimize.fixture import make_hoi_workspace
+
+    ws = tmp_path_factory.mktemp("hoi")
+    truth = make_hoi_workspace(ws, size=48, n_human=1500, n_object=400)
+    return ws, truth
+
+
+def _loop(ws, **cfg):
+    from stages.base import StageContext
+    from stages.optimize.loop import OptimConfig, Optimization
+    from stages.optimize.stage import OptimizeParams, load_inputs
+
+    ctx = StageContext(ws=ws, out=ws / "unused", stage="optimize")
+    loaded = load_inputs(ctx, OptimizeParams(), 48)
+    extra = cfg.pop("extra_terms", None)
+    config = OptimConfig(**{"steps": 6, "sdf_every": 2, "novel_size": 32, **cfg})
+    return Optimization(loaded.scene, loaded.targets, config, extra_terms=extra)
+
+
+def test_gradients_reach_every_group(tiny_ws):
+    ws, _ = tiny_ws
+    loop = _loop(ws)
+    fwd = loop.scene.forward()
+    terms, _ = loop.losses(fwd, 0)
+    loop.total(terms).backward()
+    sc = loop.scene
+    for t in (sc.pose.t, sc.pose.rot6d, sc.params.pose, sc.params.transl, sc.human.rgb, sc.object.rgb):
+        assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
+
+
+def test_seeded_runs_are_bit_identical_and_resume_continues_exactly(tiny_ws):
+    ws, _ = tiny_ws
+    a = _loop(ws, seed=3)
+    saved = {}
+    a.run(on_checkpoint=lambda ck: saved.setdefault(ck["step"], ck), checkpoint_every=3)
+    b = _loop(ws, seed=3)
+    b.run()
+    for k, v in a.scene.state().items():
+        assert torch.equal(v, b.scene.state()[k]), k
+    assert [r["total"] for r in a.history] == [r["total"] for r in b.history]
+    # resume from the step-3 checkpoint reaches the same final state
+    c = _loop(ws, seed=3)
+    c.load_checkpoint(saved[3])
+    assert c.step_index == 3
+    c.run()
+    for k, v in a.scene.state().items():
+        assert torch.equal(v, c.scene.state()[k]), k
+    assert [r["total"] for r in c.history] == [r["total"] for r in a.history]
+
+
+def test_nan_rolls_back_and_halves_learning_rates(tiny_ws):
+    ws, _ = tiny_ws
+
+    def poison(loop, fwd, step):  # NaN loss at step 2, NaN gradient at step 4
+        x = fwd.object.means.sum()
+        if step == 2:
+            return x * float("nan")
+        if step == 4:
+            return (x - x.detach()).abs().sqrt()  # value 0, gradient NaN
+        return x * 0.0
+
+    loop = _loop(ws, extra_terms={"poison": poison})
+    before = {}
+    rows = []
+    while loop.step_index < loop.config.steps:
+        if loop.step_index in (2, 4):
+            before[loop.step_index] = loop.scene.state()
+        rows.append(loop.step())
+    events = [e for e in loop.events if e["event"] == "rollback"]
+    assert [e["step"] for e in events] == [2, 4]
+    assert "loss" in events[0]["reason"] and "gradient" in events[1]["reason"]
+    assert loop.lr_scale == 0.25
+    for step in (2, 4):  # the failed step changed nothing
+        assert rows[step]["rollback"] == 1.0
+    assert rows[5]["lr_object_pose"] == pytest.approx(loop.config.lr_object_pose * 0.25 * loop.config.lr_decay, rel=1e-6)
+    for v in loop.scene.state().values():
+        assert torch.isfinite(v).all()
+
+
+def test_too_many_rollbacks_fail_cleanly(tiny_ws):
+    from stages.base import StageFailed
+
+    ws, _ = tiny_ws
+    loop = _loop(ws, max_rollbacks=2, extra_terms={"nan": lambda lp, fwd, step: fwd.object.means.sum() * float("nan")})
+    with pytest.raises(StageFailed, match="consecutive non-finite"):
+        loop.run()
+
+
+def test_weights_zero_disable_terms(tiny_ws):
+    ws, _ = tiny_ws
+    loop = _loop(ws, weights=LossWeights(rgb=0, mask=0, contact=0, collision=0))
+    terms, _ = loop.losses(loop.scene.forward(), 0)
+    assert all(float(v.detach()) == 0.0 for v in terms.values())
