@@ -4,7 +4,8 @@
 The C++ source is compiled on first use with ``torch.utils.cpp_extension.load`` into
 ``$TEHOR_CACHE_DIR/torch_extensions`` (default ``~/.cache/tehor/torch_extensions``) and called
 through ctypes on contiguous float32 buffers (no torch headers, so the build takes seconds).
-The build is keyed by the CPU's instruction-set flags because it uses ``-march=native``.
+The build is keyed by the CPU's instruction-set flags (it uses ``-march=native``) and a hash of the
+sources, so checkouts at different versions sharing one cache never rebuild each other's library.
 Colours (SH) and the depth feature stay in torch; the torch backend (``project.py``,
 ``raster_torch.py``) is the reference every kernel is tested against.
 """
@@ -24,7 +25,7 @@ import torch
 
 from stages.base import BackendUnavailable
 from stages.core.gaussians import Gaussians
-from stages.core.render.project import Splats, eval_sh_colors, pixel_ranges
+from stages.core.render.project import Splats, eval_sh_colors
 
 _SRCS = [Path(__file__).with_name("csrc") / "raster.cpp", Path(__file__).with_name("csrc") / "project.cpp"]
 _CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-std=c++17"]
@@ -36,8 +37,8 @@ _WARNED = False
 _p = ctypes.c_void_p
 _i = ctypes.c_int
 _SIGNATURES = {
-    "tehor_count_tiles": (ctypes.c_int64, [_i, _p, _i, _i, _p]),
-    "tehor_fill_tiles": (None, [_i, _p, _p, _i, _i, _p, _p]),
+    "tehor_bin_count": (ctypes.c_int64, [_i, _p, _p, _p, _i, _i, _p, _p]),
+    "tehor_bin_fill": (None, [_i, _p, _p, _i, _i, _p, _p]),
     "tehor_forward": (None, [_i, _i, _i, _p, _p, _p, _p, _p, _p, _p, _p, _p, _p, _i]),
     "tehor_backward": (None, [_i, _i, _i] + [_p] * 15 + [_i]),
     "tehor_project_forward": (None, [_i] + [_p] * 7 + [_i, _i, ctypes.c_float, _i] + [_p] * 6 + [_i]),
@@ -78,7 +79,8 @@ def _build() -> ctypes.CDLL:
     from torch.utils.cpp_extension import load
 
     _ensure_ninja_on_path()
-    name = f"tehor_raster_cpu_{_cpu_signature()}"
+    src_hash = hashlib.sha1(b"".join(p.read_bytes() for p in _SRCS) + " ".join(_CFLAGS).encode()).hexdigest()[:8]
+    name = f"tehor_raster_cpu_{_cpu_signature()}_{src_hash}"  # one build per CPU type and source version
     build_dir = extension_dir() / name
     build_dir.mkdir(parents=True, exist_ok=True)
     path = load(
@@ -136,15 +138,19 @@ class _CompositeCPU(torch.autograd.Function):
     """(means2d (M,2), conics (M,3), opacities (M,), features (M,C)) -> (feat (H,W,C), T (H,W))."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, features, rects, order, width, height):
+    def forward(ctx, means2d, conics, opacities, features, extents, visible, depths, width, height):
         lib = load_extension()
-        means2d, conics, opacities, features = (t.detach().contiguous().float() for t in (means2d, conics, opacities, features))
+        means2d, conics, opacities, features, extents, depths = (
+            t.detach().contiguous().float() for t in (means2d, conics, opacities, features, extents, depths)
+        )
+        visible = visible.contiguous().to(torch.uint8)
         M, C = features.shape
         n_tiles = ((width + 15) // 16) * ((height + 15) // 16)
         offsets = torch.empty(n_tiles + 1, dtype=torch.int64)
-        total = lib.tehor_count_tiles(M, _ptr(rects), width, height, _ptr(offsets))
+        rects = torch.empty(M, 4, dtype=torch.int32)
+        total = lib.tehor_bin_count(M, _ptr(means2d), _ptr(extents), _ptr(visible), width, height, _ptr(rects), _ptr(offsets))
         lists = torch.empty(max(total, 1), dtype=torch.int32)
-        lib.tehor_fill_tiles(M, _ptr(rects), _ptr(order), width, height, _ptr(offsets), _ptr(lists))
+        lib.tehor_bin_fill(M, _ptr(rects), _ptr(depths), width, height, _ptr(offsets), _ptr(lists))
         feat = torch.empty(height * width, C, dtype=torch.float32)
         T = torch.empty(height * width, dtype=torch.float32)
         ncon = torch.empty(height * width, dtype=torch.int32)
@@ -171,15 +177,15 @@ class _CompositeCPU(torch.autograd.Function):
             _ptr(offsets), _ptr(lists), _ptr(T), _ptr(ncon), _ptr(grad_feat), _ptr(grad_T),
             _ptr(g_means2d), _ptr(g_conics), _ptr(g_opac), _ptr(g_feats), torch.get_num_threads(),
         )
-        return g_means2d, g_conics, g_opac, g_feats, None, None, None, None
+        return g_means2d, g_conics, g_opac, g_feats, None, None, None, None, None
 
 
 def composite_cpu(splats: Splats, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Same contract as :func:`stages.core.render.raster_torch.composite_torch` (float32, CPU)."""
-    lo, hi = pixel_ranges(splats, width, height)
-    rects = torch.cat([lo, hi], 1).to(torch.int32).contiguous()
-    order = torch.argsort(splats.depths, stable=True).contiguous()
-    return _CompositeCPU.apply(splats.means2d, splats.conics, splats.opacities, splats.features, rects, order, width, height)
+    return _CompositeCPU.apply(
+        splats.means2d, splats.conics, splats.opacities, splats.features, splats.extents, splats.visible,
+        splats.depths, width, height,
+    )
 
 
 class _ProjectCPU(torch.autograd.Function):

@@ -29,7 +29,7 @@ class RenderOutput:
     n_visible: int
 
 
-def _check_inputs(g, viewmat, K, width, height, background, groups, n_groups, filter_3d) -> None:
+def _check_inputs(g, viewmat, K, width, height, background, groups, n_groups, filter_3d, near) -> None:
     if not isinstance(g, Gaussians):
         raise TypeError(f"render() expects a Gaussians, got {type(g).__name__}")
     g.validate()
@@ -48,6 +48,8 @@ def _check_inputs(g, viewmat, K, width, height, background, groups, n_groups, fi
             raise ValueError(f"render(): background must be (3,) or ({height}, {width}, 3), got {tuple(background.shape)}")
         if not torch.isfinite(background).all():
             raise ValueError("render(): background contains NaN or Inf")
+    if not near > 0:
+        raise ValueError(f"render(): near must be > 0, got {near}")
     if n_groups < 0:
         raise ValueError(f"render(): n_groups must be >= 0, got {n_groups}")
     if n_groups > 0:
@@ -119,7 +121,7 @@ def render(
 
     Raises ValueError on NaN/Inf or mis-shaped inputs.
     """
-    _check_inputs(gaussians, viewmat, K, width, height, background, groups, n_groups, filter_3d)
+    _check_inputs(gaussians, viewmat, K, width, height, background, groups, n_groups, filter_3d, near)
     width, height = int(width), int(height)
     dtype, dev = gaussians.dtype, gaussians.device
     backend = resolve_backend(backend, dev, dtype)

@@ -48,6 +48,26 @@ struct Tile {
   int x0, y0, x1, y1;  // pixel bounds, half-open
 };
 
+// Pixel columns [*x0, *x1) of row y where splat alpha can reach 1/255: the ellipse
+// a dx^2 + 2 b dx dy + c dy^2 <= 2 ln(255 o) solved for dx (d = mean - pixel centre), widened by a
+// small margin; clipped to [xa, xb).  The per-pixel alpha test still decides, so this only skips work.
+inline void row_span(float mx, float dy, float ca, float cb, float cc, float q2, int xa, int xb, int* x0, int* x1) {
+  const float disc = cb * cb * dy * dy - ca * (cc * dy * dy - q2);
+  if (!(disc >= 0.0f)) {
+    *x0 = *x1 = xa;
+    return;
+  }
+  const float sq = std::sqrt(disc), inv = 1.0f / ca;
+  const float dx_lo = (-cb * dy - sq) * inv, dx_hi = (-cb * dy + sq) * inv;
+  // pixel centre px = x + 0.5 = mx - dx  =>  x in [mx - dx_hi - 0.5, mx - dx_lo - 0.5]
+  const float lo = std::ceil(mx - dx_hi - 0.5f - 0.01f), hi = std::floor(mx - dx_lo - 0.5f + 0.01f);
+  *x0 = std::max(xa, (int)std::min(std::max(lo, -1.0f), 1e9f));
+  *x1 = std::min(xb, (int)std::min(std::max(hi + 1.0f, -1.0f), 1e9f));
+  if (*x1 < *x0) *x1 = *x0;
+}
+
+inline float ellipse_q2(float o) { return 2.0f * std::log(std::max(o * 255.0f, 1.0f)) * 1.0001f + 1e-4f; }
+
 inline Tile tile_bounds(int t, int tiles_x, int W, int H) {
   int tx = t % tiles_x, ty = t / tiles_x;
   return {tx * TILE, ty * TILE, std::min((tx + 1) * TILE, W), std::min((ty + 1) * TILE, H)};
@@ -57,15 +77,27 @@ inline Tile tile_bounds(int t, int tiles_x, int W, int H) {
 
 extern "C" {
 
-// rects (M, 4) int32 inclusive pixel boxes [x0, y0, x1, y1] (clamped to the image; x1 < x0 = culled).
-// offsets (n_tiles + 1) int64 out.  Returns the number of (tile, splat) pairs.
-int64_t tehor_count_tiles(int M, const int32_t* rects, int W, int H, int64_t* offsets) {
+// Binning, step 1.  From means2d (M, 2), extents (M, 2) and visible (M,) compute the inclusive
+// pixel boxes rects (M, 4) int32 [x0, y0, x1, y1] (pixel j is in when its centre j + 0.5 is within
+// mean +- extent; clamped to the image; x1 < x0 marks a culled splat) and the per-tile counts as
+// offsets (n_tiles + 1) int64 (exclusive prefix sums).  Returns the number of (tile, splat) pairs.
+int64_t tehor_bin_count(int M, const float* means2d, const float* extents, const uint8_t* visible, int W, int H,
+                        int32_t* rects, int64_t* offsets) {
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   const int n_tiles = tiles_x * tiles_y;
   std::memset(offsets, 0, sizeof(int64_t) * (n_tiles + 1));
   for (int m = 0; m < M; ++m) {
-    const int32_t* r = rects + 4 * m;
-    if (r[2] < r[0] || r[3] < r[1]) continue;  // culled: empty box
+    int32_t* r = rects + 4 * m;
+    if (!visible[m]) {
+      r[0] = r[1] = 0, r[2] = r[3] = -1;
+      continue;
+    }
+    const float lim[2] = {(float)(W - 1), (float)(H - 1)};
+    for (int a = 0; a < 2; ++a) {
+      const float c = means2d[2 * m + a], e = extents[2 * m + a];
+      r[a] = (int32_t)std::min(std::max(std::ceil(c - e - 0.5f), 0.0f), lim[a]);
+      r[a + 2] = (int32_t)std::min(std::max(std::floor(c + e - 0.5f), 0.0f), lim[a]);
+    }
     for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
       for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) offsets[ty * tiles_x + tx + 1] += 1;
   }
@@ -73,15 +105,38 @@ int64_t tehor_count_tiles(int M, const int32_t* rects, int W, int H, int64_t* of
   return offsets[n_tiles];
 }
 
-// Fill per-tile splat lists in the given depth order (order (M,) int64: front to back).
-void tehor_fill_tiles(int M, const int32_t* rects, const int64_t* order, int W, int H, const int64_t* offsets,
-                      int32_t* lists) {
+// Binning, step 2.  Visible splats sorted front to back by depth (stable LSD radix sort on the
+// float bits, valid because depths are > 0; ties keep input order), then appended to their tiles,
+// so every tile list is depth-sorted.
+void tehor_bin_fill(int M, const int32_t* rects, const float* depths, int W, int H, const int64_t* offsets,
+                    int32_t* lists) {
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
-  std::vector<int64_t> cursor(offsets, offsets + tiles_x * tiles_y);
-  for (int k = 0; k < M; ++k) {
-    const int m = (int)order[k];
+  std::vector<uint32_t> key, key2;
+  std::vector<int32_t> idx, idx2;
+  key.reserve(M), idx.reserve(M);
+  for (int m = 0; m < M; ++m) {
     const int32_t* r = rects + 4 * m;
     if (r[2] < r[0] || r[3] < r[1]) continue;
+    uint32_t bits;
+    std::memcpy(&bits, depths + m, 4);
+    key.push_back(bits), idx.push_back(m);
+  }
+  const size_t n = key.size();
+  key2.resize(n), idx2.resize(n);
+  for (int shift = 0; shift < 32; shift += 11) {
+    size_t count[2049] = {0};
+    for (size_t i = 0; i < n; ++i) ++count[((key[i] >> shift) & 2047u) + 1];
+    for (int b = 0; b < 2048; ++b) count[b + 1] += count[b];
+    for (size_t i = 0; i < n; ++i) {
+      const size_t dst = count[(key[i] >> shift) & 2047u]++;
+      key2[dst] = key[i], idx2[dst] = idx[i];
+    }
+    key.swap(key2), idx.swap(idx2);
+  }
+  std::vector<int64_t> cursor(offsets, offsets + tiles_x * tiles_y);
+  for (size_t k = 0; k < n; ++k) {
+    const int m = idx[k];
+    const int32_t* r = rects + 4 * m;
     for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
       for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) lists[cursor[ty * tiles_x + tx]++] = m;
   }
@@ -116,10 +171,13 @@ void tehor_forward(int W, int H, int C, const float* means2d, const float* conic
         const float mx = means2d[2 * m], my = means2d[2 * m + 1];
         const float ca = conics[3 * m], cb = conics[3 * m + 1], cc = conics[3 * m + 2];
         const float o = opac[m];
+        const float q2 = ellipse_q2(o);
         const float* f = feats + (size_t)m * C;
         for (int y = ya; y < yb; ++y) {
           const float dy = my - ((float)y + 0.5f);
-          for (int x = xa; x < xb; ++x) {
+          int x0, x1;
+          row_span(mx, dy, ca, cb, cc, q2, xa, xb, &x0, &x1);
+          for (int x = x0; x < x1; ++x) {
             const int p = (y - tb.y0) * tw + (x - tb.x0);
             if (done[p]) continue;
             const float dx = mx - ((float)x + 0.5f);
@@ -192,13 +250,16 @@ void tehor_backward(int W, int H, int C, const float* means2d, const float* coni
         const float mx = means2d[2 * m], my = means2d[2 * m + 1];
         const float ca = conics[3 * m], cb = conics[3 * m + 1], cc = conics[3 * m + 2];
         const float o = opac[m];
+        const float q2 = ellipse_q2(o);
         const float* f = feats + (size_t)m * C;
         float gmx = 0, gmy = 0, gca = 0, gcb = 0, gcc = 0, go = 0;
         std::fill(gf.begin(), gf.end(), 0.0f);
         bool touched = false;
         for (int y = ya; y < yb; ++y) {
           const float dy = my - ((float)y + 0.5f);
-          for (int x = xa; x < xb; ++x) {
+          int x0, x1;
+          row_span(mx, dy, ca, cb, cc, q2, xa, xb, &x0, &x1);
+          for (int x = x0; x < x1; ++x) {
             const int p = (y - tb.y0) * tw + (x - tb.x0);
             if (rank >= ncon[p]) continue;
             const float dx = mx - ((float)x + 0.5f);
