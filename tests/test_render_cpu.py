@@ -159,3 +159,23 @@ def test_explicit_cpu_backend_without_compiler_is_backend_unavailable(tmp_path):
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.strip().splitlines()[-1] == "unavailable 3 True", out.stderr[-2000:]
+
+
+def test_cpu_more_edge_cases_match_torch():
+    near = random_scene(6, seed=6, dtype=torch.float32, log_scale=math.log(0.3), spread=0.1, depth=0.05)
+    _assert_same(*_render_both(near, 16, 12))  # straddling the near plane: huge footprints
+    side = random_scene(40, seed=7, dtype=torch.float32, log_scale=math.log(0.05), spread=1.0)
+    side.means[:20, 0] += 1.5  # partly and fully off-screen
+    _assert_same(*_render_both(side, 23, 31))
+    clear = random_scene(30, seed=8, dtype=torch.float32)
+    clear.opacity_logits[:] = -30.0
+    ref, fast = _render_both(clear, 12, 9)
+    assert fast[0].alpha.abs().max() == 0 and fast[0].n_visible == 0
+    _assert_same(ref, fast)
+
+
+def test_cpu_rejects_nan_and_inf_like_torch():
+    g = random_scene(5, seed=1, dtype=torch.float32)
+    g.rgb[2, 1] = float("inf")
+    with pytest.raises(ValueError, match="rgb contains NaN or Inf"):
+        render(g, EYE, intrinsics(8, 8, dtype=torch.float32), 8, 8, backend="cpu")

@@ -29,13 +29,30 @@ class RenderOutput:
     n_visible: int
 
 
+def _all_finite(t: torch.Tensor) -> bool:
+    """Cheap test first (a NaN/Inf anywhere makes the sum non-finite), exact test only if it fails."""
+    return bool(torch.isfinite(t.detach().sum())) or bool(torch.isfinite(t.detach()).all())
+
+
+def _validate_gaussians(g: Gaussians) -> None:
+    """Same checks and messages as ``Gaussians.validate`` at a fraction of the cost for large N."""
+    n = len(g)
+    shapes = {"means": (n, 3), "quats": (n, 4), "log_scales": (n, 3), "opacity_logits": (n,), "rgb": (n, 3)}
+    for name, shape in shapes.items():
+        t = getattr(g, name)
+        if tuple(t.shape) != shape:
+            raise ValueError(f"Gaussians.{name} has shape {tuple(t.shape)}, expected {shape}")
+        if not _all_finite(t):
+            raise ValueError(f"Gaussians.{name} contains NaN or Inf")
+
+
 def _check_inputs(g, viewmat, K, width, height, background, groups, n_groups, filter_3d, near) -> None:
     if not isinstance(g, Gaussians):
         raise TypeError(f"render() expects a Gaussians, got {type(g).__name__}")
-    g.validate()
+    _validate_gaussians(g)
     if g.sh_rest is not None and (g.sh_rest.ndim != 3 or g.sh_rest.shape[0] != len(g) or g.sh_rest.shape[2] != 3):
         raise ValueError(f"Gaussians.sh_rest has shape {tuple(g.sh_rest.shape)}, expected ({len(g)}, K, 3)")
-    if g.sh_rest is not None and not torch.isfinite(g.sh_rest).all():
+    if g.sh_rest is not None and not _all_finite(g.sh_rest):
         raise ValueError("Gaussians.sh_rest contains NaN or Inf")
     if int(width) != width or int(height) != height or width < 1 or height < 1:
         raise ValueError(f"render(): width and height must be positive integers, got {width}x{height}")
