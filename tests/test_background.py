@@ -147,3 +147,18 @@ def test_diffusers_backend_end_to_end_on_tiny_random_pipeline(tmp_path):
     holes = dilate(read_mask(ws / "masks/human.png") | read_mask(ws / "masks/object.png"), res.info["dilate_px"] + 6)
     assert np.abs(back[~holes] - img[~holes]).max() <= 1 / 255 + 1e-6
     assert np.abs(back[read_mask(ws / "masks/object.png")] - img[read_mask(ws / "masks/object.png")]).mean() > 0.01
+
+
+def test_cli_inpaint_bg_and_cache(tmp_path):
+    from typer.testing import CliRunner
+
+    from tehor_cli.app import app
+
+    ws, *_ = _workspace(tmp_path)
+    r = CliRunner().invoke(app, ["inpaint-bg", str(ws), "--no-extras", "--dilate", "2"])
+    assert r.exit_code == 0, r.output
+    assert (ws / "background.png").is_file() and not (ws / "background/object_removed.png").exists()
+    r2 = CliRunner().invoke(app, ["inpaint-bg", str(ws), "--no-extras", "--dilate", "2"])
+    assert r2.exit_code == 0 and "up to date" in r2.output.lower()
+    r3 = CliRunner().invoke(app, ["inpaint-bg", str(ws), "--backend", "magic"])
+    assert r3.exit_code == 2 and "choose auto, opencv or diffusers" in r3.output
