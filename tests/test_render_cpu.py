@@ -179,3 +179,17 @@ def test_cpu_rejects_nan_and_inf_like_torch():
     g.rgb[2, 1] = float("inf")
     with pytest.raises(ValueError, match="rgb contains NaN or Inf"):
         render(g, EYE, intrinsics(8, 8, dtype=torch.float32), 8, 8, backend="cpu")
+
+
+def test_viewmat_gradient_with_cpu_backend_matches_torch():
+    from stages.core.camera import look_at
+
+    g = random_scene(200, seed=9, dtype=torch.float32, log_scale=math.log(0.04), spread=1.0)
+    base = look_at((0.1, -0.1, 0.0), (0.0, 0.0, 2.5))
+    res = {}
+    for be in ("torch", "cpu"):
+        vm = base.clone().requires_grad_(True)
+        out = render(g, vm, intrinsics(30, 24, dtype=torch.float32), 30, 24, backend=be)
+        (out.rgb * torch.linspace(0, 1, 30)[None, :, None]).sum().backward()
+        res[be] = vm.grad
+    assert res["torch"].abs().max() > 0 and rel_err(res["cpu"], res["torch"]) < 1e-4

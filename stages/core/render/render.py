@@ -134,7 +134,8 @@ def render(
     (j + 0.5, i + 0.5).  background None (black) | (3,) | (H, W, 3).  groups (N,) long in
     [0, n_groups) for per-group alpha.  filter_3d (N,) Mip-Splatting 3D smoothing variance (m^2,
     from :func:`compute_filter_3d`) or None; mip_2d toggles the 2D Mip filter (else 3DGS's 0.3 px^2
-    dilation).  Gaussians whose centre has camera z <= ``near`` are culled.
+    dilation).  Gaussians whose centre has camera z <= ``near`` are culled.  Gradients also reach
+    ``viewmat`` when it requires grad (the cpu backend then projects in torch); ``K`` gets none.
 
     Raises ValueError on NaN/Inf or mis-shaped inputs.
     """
@@ -155,7 +156,7 @@ def render(
     if backend == "cpu" and (dev.type != "cpu" or dtype != torch.float32):
         raise ValueError(f"render backend 'cpu' needs float32 CPU tensors, got {dtype} on {dev}; use backend='torch'")
 
-    if backend == "cpu":
+    if backend == "cpu" and not viewmat.requires_grad:  # the fused C++ projection has no viewmat gradient
         from stages.core.render.raster_cpu import project_cpu
 
         splats = project_cpu(gaussians, viewmat, K, width, height, groups, n_groups, filter_3d, mip_2d, near)
