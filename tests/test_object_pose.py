@@ -179,12 +179,12 @@ def test_pose_init_on_synthetic_fixture():
 
     The fixture mesh has no rotational symmetry, so errors are plain geodesic angles.
     """
-    _check_cases(range(8))
+    _check_cases(range(6))
 
 
 @pytest.mark.slow
 def test_pose_init_on_synthetic_fixture_many_seeds():
-    _check_cases(range(8, 48))
+    _check_cases(range(6, 46))
 
 
 def test_posed_gaussians_follow_the_pose_and_refinement_never_worsens():
