@@ -56,7 +56,7 @@ def test_shift_pulls_plate_onto_sphere_smoothly_without_tearing():
     h_pts = human.sample(4000, seed=0)
     o_pts = np.asarray(obj.vertices)
     res = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces, np.asarray(h_pts), o_pts,
-                                   ShiftParams(human_shift=0.0))
+                                   ShiftParams(human_shift=0.0, gap=0.0))
     assert len(res.object_handles) > 0 and res.info["contact_gaussians_object"] > 0
     gap = closest_on_mesh(res.object_vertices[res.object_handles], human).distance
     assert gap.max() < 1e-9  # handles lie on the human surface
@@ -80,7 +80,11 @@ def test_shift_moves_human_too_and_nothing_without_contact():
     res = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces,
                                    human.vertices, obj.vertices, ShiftParams(human_shift=1.0))
     assert res.info["human_handles"] > 0
-    assert res.info["human_handle_gap_after_m"] < 1e-9
+    assert res.info["human_handle_gap_after_m"] == pytest.approx(0.001, abs=1e-6)  # the default 1 mm gap
+    # ... on the outside: the contact vertices are not inside the object by winding number
+    from stages.core.geometry import inside_mask
+
+    assert not inside_mask(res.human_vertices[res.human_handles], (res.object_vertices, obj.faces)).any()
     far = contact_consistent_shift(human.vertices, human.faces, obj.vertices + [0, 0, 0.5], obj.faces,
                                    human.vertices, obj.vertices + [0, 0, 0.5])
     assert far.info["object_handles"] == 0 and far.info["human_handles"] == 0
@@ -158,12 +162,12 @@ def test_to_mesh_stage_writes_contact_consistent_coloured_meshes(hoi_workspace, 
     assert len(human.vertices) == len(hv)  # body vertex order kept
     shift = result.info["shift"]
     assert shift["object_handles"] > 0 and shift["human_handles"] > 0
-    assert shift["human_handle_gap_after_m"] < 1e-6
+    assert shift["human_handle_gap_after_m"] < 1.5e-3
     # the object now touches the hand: min human->object surface distance ~ 0 (it was ~2 cm)
     before = closest_on_mesh(hv, (np.asarray(trimesh.load(ws / "object/mesh.obj").vertices) * 0.2 + t,
                                   trimesh.load(ws / "object/mesh.obj").faces)).distance.min()
     after = closest_on_mesh(np.asarray(human.vertices), obj).distance.min()
-    assert before > 0.01 and after < 1e-3
+    assert before > 0.01 and after < 1.5e-3
     # colours come from the Gaussians: human red, object blue
     hc = np.asarray(human.visual.vertex_colors)[:, :3]
     oc = np.asarray(obj.visual.vertex_colors)[:, :3]

@@ -4,7 +4,9 @@
    Gaussians within ``thresh`` of a human Gaussian.
 2. Their mesh vertices ("handles"): for each contact Gaussian its nearest mesh vertex, plus every
    vertex whose nearest Gaussian is a contact Gaussian.
-3. Object handles move to their closest point on the human surface (gap -> 0); the displacement
+3. Object handles move to their closest point on the human surface (gap -> 0, or rather to
+   ``gap`` = 1 mm outside it along the face normal, so that a touching vertex is not a
+   coin-flip "inside" for the winding-number collision test); the displacement
    is spread over the object by a harmonic (Laplace) interpolation on the welded vertex graph,
    multiplied by a Gaussian falloff ``exp(-(g / radius)^2)`` of the graph (geodesic-ish)
    distance ``g`` to the nearest handle.  Both factors are continuous on the mesh, so the
@@ -32,6 +34,8 @@ class ShiftParams:
     human_radius: float = 0.05  # falloff radius of the human displacement (m)
     human_shift: float = 1.0  # fraction of the remaining gap the human closes (0 = object only)
     max_shift: float = 0.15  # handles needing a larger move are ignored (m)
+    gap: float = 0.001  # handles stop this far outside the other surface (along its face normal), so that
+    # touching vertices are not counted as penetrating by a winding-number test (exactly-on-surface = w 0.5)
 
 
 @dataclass
@@ -113,16 +117,26 @@ def spread_displacement(vertices: np.ndarray, faces: np.ndarray, handles: np.nda
     return (field_u * fall[:, None])[inv]
 
 
-def _handles(verts: np.ndarray, gauss: np.ndarray, contact: np.ndarray) -> np.ndarray:
-    """Vertex ids corresponding to contact Gaussians (see module doc, step 2)."""
+def _handles(verts: np.ndarray, gauss: np.ndarray, contact: np.ndarray, radius: float) -> np.ndarray:
+    """Vertex ids corresponding to contact Gaussians (see module doc, step 2); the vertices owned
+    through "nearest Gaussian" must also lie within ``radius`` of it."""
     from scipy.spatial import cKDTree
 
     if not contact.any():
         return np.zeros(0, np.int64)
     nearest_vertex = cKDTree(verts).query(gauss[contact])[1]
-    nearest_gauss = cKDTree(gauss).query(verts)[1]
-    own = np.nonzero(contact[nearest_gauss])[0]
+    d, nearest_gauss = cKDTree(gauss).query(verts)
+    own = np.nonzero(contact[nearest_gauss] & (d < radius))[0]
     return np.unique(np.r_[nearest_vertex, own]).astype(np.int64)
+
+
+def _targets(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, gap: float):
+    """Closest surface points, pushed ``gap`` out along the face normal.  -> (targets (N,3), distances (N,))."""
+    hit = closest_on_mesh(points, (verts, faces))
+    tri = verts[faces[hit.face]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    return hit.point + gap * n, hit.distance
 
 
 def contact_gaussians(human_means: np.ndarray, object_means: np.ndarray, thresh: float) -> tuple[np.ndarray, np.ndarray]:
@@ -143,31 +157,31 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
     human_v = np.asarray(human_v, np.float64)
     object_v = np.asarray(object_v, np.float64)
     ch, co = contact_gaussians(np.asarray(human_means, np.float64), np.asarray(object_means, np.float64), p.thresh)
-    hh = _handles(human_v, np.asarray(human_means, np.float64), ch)
-    oh = _handles(object_v, np.asarray(object_means, np.float64), co)
+    hh = _handles(human_v, np.asarray(human_means, np.float64), ch, p.thresh)
+    oh = _handles(object_v, np.asarray(object_means, np.float64), co, p.thresh)
     info: dict = {"contact_gaussians_human": int(ch.sum()), "contact_gaussians_object": int(co.sum())}
 
     new_o = object_v.copy()
     if len(oh):
-        hit = closest_on_mesh(object_v[oh], (human_v, human_f))
-        ok = hit.distance <= p.max_shift
+        target, dist = _targets(object_v[oh], human_v, human_f, p.gap)
+        ok = dist <= p.max_shift
         info["object_handles_skipped"] = int((~ok).sum())
         oh = oh[ok]
-        disp = hit.point[ok] - object_v[oh]
+        disp = target[ok] - object_v[oh]
         new_o = object_v + spread_displacement(object_v, object_f, oh, disp, p.object_radius)
-        info["object_gap_before_m"] = float(hit.distance[ok].mean()) if ok.any() else 0.0
+        info["object_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     new_h = human_v.copy()
     if len(hh) and p.human_shift > 0:
-        hit = closest_on_mesh(human_v[hh], (new_o, object_f))
-        ok = hit.distance <= p.max_shift
+        target, dist = _targets(human_v[hh], new_o, object_f, p.gap)
+        ok = dist <= p.max_shift
         info["human_handles_skipped"] = int((~ok).sum())
         hh = hh[ok]
-        disp = p.human_shift * (hit.point[ok] - human_v[hh])
+        disp = p.human_shift * (target[ok] - human_v[hh])
         new_h = human_v + spread_displacement(human_v, human_f, hh, disp, p.human_radius)
-        info["human_gap_before_m"] = float(hit.distance[ok].mean()) if ok.any() else 0.0
+        info["human_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     else:
         hh = hh[:0] if p.human_shift <= 0 else hh
-    # residual gaps at the handles (0 up to the second pass moving the human under the object handles)
+    # residual gaps at the handles (= gap, up to the second pass moving the human under the object handles)
     if len(oh):
         info["object_handle_gap_after_m"] = float(closest_on_mesh(new_o[oh], (new_h, human_f)).distance.max())
     if len(hh):

@@ -33,6 +33,7 @@ class MeshParams:
     human_radius: float = 0.05  # how far the human's local shift reaches (m)
     human_shift: float = 1.0  # fraction of the remaining gap closed by moving the human (0: object only)
     max_shift: float = 0.15  # contact handles that would move farther than this (m) are ignored
+    gap: float = 0.001  # contact vertices stop this far (m) outside the other surface (0 = exactly on it)
     smplx_dir: str | None = None  # SMPL-X model folder when optimize/body.npz is an SMPL-X body
     preview_size: int = 512  # longer side of each preview panel (pixels)
 
@@ -54,6 +55,8 @@ def _check(p: MeshParams) -> None:
     for name in ("thresh", "object_radius", "human_radius", "max_shift"):
         if not getattr(p, name) > 0:
             raise UsageError(f"to-mesh: --{name.replace('_', '-')} must be > 0 (got {getattr(p, name)})")
+    if not 0.0 <= p.gap < p.thresh:
+        raise UsageError(f"to-mesh: --gap must be in [0, --thresh) (got {p.gap})")
     if not 0.0 <= p.human_shift <= 1.0:
         raise UsageError(f"to-mesh: --human-shift must be in [0, 1] (got {p.human_shift})")
     if p.preview_size < 16:
@@ -136,7 +139,8 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
         with ctx.task("contact-consistent shift"):
             res = contact_consistent_shift(
                 hv, hf, ov, of, h_pts, o_pts,
-                ShiftParams(p.thresh, p.object_radius, p.human_radius, p.human_shift, p.max_shift),
+                ShiftParams(thresh=p.thresh, object_radius=p.object_radius, human_radius=p.human_radius,
+                            human_shift=p.human_shift, max_shift=p.max_shift, gap=p.gap),
             )
         hv2, ov2 = res.human_vertices, res.object_vertices
         info["shift"] = res.info
@@ -171,7 +175,7 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
 
 STAGE = Stage(
     name="to-mesh",
-    version="1",
+    version="2",
     inputs=("optimize/body.npz", "optimize/object_pose.json"),
     optional_inputs=("optimize/human.ply", "optimize/object.ply", "camera.json"),
     outputs=("mesh/human_mesh.obj", "mesh/object_mesh.obj", "mesh/scene.glb", "mesh/preview.png", "mesh/mesh_info.json"),
