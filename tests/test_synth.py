@@ -234,3 +234,24 @@ def test_gt_scores_perfectly(small_scene):
     worse = score(gt_h, moved, folder / "gt")
     assert worse["cd_object_cm"] > 20 * max(m["cd_object_cm"], 0.1)
     assert worse["contact_f1"] < 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_scenario_labels_match_its_caption(name, body):
+    """Contact scenes touch with the captioned parts (and nothing penetrates); non-contact ones keep clear."""
+    from stages.synth.placement import signed_distance
+    from stages.synth.scene import generate_scene
+
+    scene = generate_scene(name, seed=1, size=64)
+    sc = get_scenario(name)
+    assert scene.object_mask.any() and scene.human_mask.any()
+    d = signed_distance(np.asarray(scene.human_mesh.vertices), scene.object_mesh)
+    assert d.min() > -0.005  # no body vertex deeper than 5 mm inside the object
+    if sc.contact:
+        for part in sc.contact_parts:
+            ids = body.part_vertices(part).numpy()
+            assert scene.contact[ids].any(), (name, part)
+    else:
+        assert not scene.contact.any()
+        assert d.min() > 0.05

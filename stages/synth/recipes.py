@@ -170,10 +170,11 @@ SCENARIOS: dict[str, Scenario] = {
                 "right upper arm": mix((1, DOWN), (0.35, RIGHT)),
                 "right forearm": mix((1, DOWN), (0.3, RIGHT), (0.3, FORWARD)),
             },
-            placement=Placement(mode="touch", parts=("right shoulder",), direction=mix((1, UP), (0.15, RIGHT))),
+            extra_rotations={"neck01": (0.0, 0.0, 20.0)},  # head tilted to the left, away from the load
+            placement=Placement(mode="touch", parts=("right shoulder",), direction=mix((1, UP), (0.5, RIGHT))),
             object_kinds=(
-                ("box", "box", (0.25, 0.25, 0.2), (0.32, 0.35, 0.25)),
-                ("cylinder", "barrel", (0.22, 0.22, 0.25), (0.3, 0.3, 0.32)),
+                ("box", "box", (0.2, 0.2, 0.16), (0.28, 0.3, 0.22)),
+                ("cylinder", "barrel", (0.2, 0.2, 0.22), (0.26, 0.26, 0.28)),
             ),
             sentence="A person is carrying a {obj} on their right shoulder.",
             contact_parts=("right shoulder",),
