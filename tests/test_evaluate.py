@@ -142,14 +142,14 @@ def _run(ws, **kw):
 
 def test_stage_writes_eval_json_with_conventions(ws_with_gt):
     ws, gt = ws_with_gt
-    r = _run(ws, gt_dir=str(gt), samples=2000)
+    r = _run(ws, gt=str(gt), samples=2000)
     assert r["cd_human_cm"] == pytest.approx(0.0, abs=1e-4)  # OBJ text precision
     assert r["contact_recall"] == 1.0  # the single GT label is predicted
     assert r["contact_precision"] < 0.1  # ... among many predicted contact vertices
     assert r["meta"]["category"] == "box"
     assert r["conventions"]["contact"]["gt"] == "human_contact.npy labels"
     assert r["conventions"]["predicted_pelvis_from"] == "mesh/mesh_info.json"
-    g = _run(ws, gt_dir=str(gt), samples=2000, gaussians=True)
+    g = _run(ws, gt=str(gt), samples=2000, gaussians=True)
     assert g["prediction"] == "gaussian centres" and g["contact_f1"] is None
     assert g["collision"] == pytest.approx(r["collision"])
     assert g["cd_human_cm"] < 3.0
@@ -160,12 +160,12 @@ def test_stage_gt_errors_are_one_line_usage_errors(ws_with_gt, tmp_path):
     with pytest.raises(UsageError, match="no ground truth"):
         _run(ws)
     with pytest.raises(UsageError, match="not a folder"):
-        _run(ws, gt_dir=str(tmp_path / "nope"))
+        _run(ws, gt=str(tmp_path / "nope"))
     np.save(gt / "human_contact.npy", np.zeros(5, bool))
     with pytest.raises(UsageError, match="one bool per vertex"):
-        _run(ws, gt_dir=str(gt))
+        _run(ws, gt=str(gt))
     (gt / "object_mesh.obj").unlink()
     with pytest.raises(UsageError, match="object_mesh"):
-        _run(ws, gt_dir=str(gt))
+        _run(ws, gt=str(gt))
     with pytest.raises(UsageError, match="--align"):
-        _run(ws, gt_dir=str(gt), align="bogus")
+        _run(ws, gt=str(gt), align="bogus")

@@ -26,8 +26,9 @@ GAUSSIAN_INPUTS = ("optimize/human.ply", "optimize/object.ply")
 @dataclass
 class EvalParams:
     backend: str = "metrics"
-    gt_dir: str | None = None  # default: WS/gt when present
-    gt_files: tuple[str, ...] = field(default=(), metadata=FILE)  # filled from gt_dir by the CLI (hashed)
+    gt: str | None = None  # GT folder; default: WS/gt when present
+    gt_files: tuple[str, ...] = field(default=(), metadata=FILE)  # the GT folder's files, filled by the CLI so
+    # that they are hashed into the cache key (when empty they are found in ``gt`` at run time, unhashed)
     align: str = "root"  # root | procrustes | none
     samples: int = 10000  # surface samples per mesh for CD
     seed: int = 0
@@ -42,8 +43,8 @@ class EvalParams:
 
 
 def _gt_dir(p: EvalParams, ws: Path) -> Path | None:
-    if p.gt_dir:
-        return Path(p.gt_dir)
+    if p.gt:
+        return Path(p.gt)
     return ws / "gt" if (ws / "gt").is_dir() else None
 
 
@@ -136,6 +137,12 @@ def _posed_template(ctx: StageContext) -> Shape | None:
     return Shape(apply_pose(v, R, t, s), f)
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def run(ctx: StageContext, p: EvalParams) -> StageResult:
     from stages.evaluate.metrics import score_sample
 
@@ -166,6 +173,7 @@ def run(ctx: StageContext, p: EvalParams) -> StageResult:
         result |= metrics
         result["meta"] = gt.meta
         result["gt_files"] = gt.files
+        result["gt_sha256"] = {name: _sha256(Path(path)) for name, path in gt.files.items()}
         info = {k: metrics[k] for k in ("cd_human_cm", "cd_object_cm", "contact_f1", "collision")}
     if p.clip_model or p.vqa_model:
         from stages.evaluate.text_align import text_alignment

@@ -93,7 +93,7 @@ def register(app: typer.Typer) -> None:
             gt_dir = ws / "gt"
         files = tuple(str(f) for f in gt_files(gt_dir)) if gt_dir is not None else ()
         params = EvalParams(
-            gt_dir=None if gt_dir is None else str(gt_dir), gt_files=files, align=align, samples=samples, seed=seed,
+            gt=None if gt_dir is None else str(gt_dir), gt_files=files, align=align, samples=samples, seed=seed,
             contact_thresh=contact_thresh, no_contact=no_contact, cd_mode=cd_mode, gaussians=gaussians,
             clip_model=None if clip_model is None else str(as_path(clip_model)),
             vqa_model=None if vqa_model is None else str(as_path(vqa_model)), text=text,
