@@ -206,3 +206,14 @@ def test_posed_gaussians_follow_the_pose_and_refinement_never_worsens():
     assert info["iou_after"] >= info["iou_before"] or not info["accepted"]
     sil = lambda R_, t_, s_: silhouette(s_ * v @ R_.T + t_, f, sc.K, 96, 96)  # noqa: E731
     assert mask_iou(sil(R1, t1, s1), sc.mask) >= mask_iou(sil(R0, t0, sc.s), sc.mask) - 1e-9
+
+
+def test_occluded_pixels_are_left_out_of_the_iou():
+    a = np.zeros((10, 10), bool)
+    a[2:8, 2:8] = True
+    visible = a.copy()
+    visible[:, 5:] = False  # the right half is hidden by the human
+    human = np.zeros_like(a)
+    human[:, 5:] = True
+    assert mask_iou(a, visible) < 0.6
+    assert mask_iou(a, visible, ignore=human & ~visible) == 1.0

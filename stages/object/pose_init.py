@@ -45,6 +45,7 @@ class SearchView:
     mask: np.ndarray
     image: np.ndarray | None
     box: np.ndarray  # mask bbox in crop pixels (x0, y0, x1, y1), pixel-edge coordinates
+    ignore: np.ndarray | None = None  # (h, w) bool: pixels left out of the IoU (possible occluders: the human)
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:
@@ -56,7 +57,7 @@ def mask_box(mask: np.ndarray) -> np.ndarray:
 
 
 def make_search_view(mask: np.ndarray, K: np.ndarray, image: np.ndarray | None = None,
-                     size: int = SEARCH_SIZE, margin: float = 0.5) -> SearchView:
+                     size: int = SEARCH_SIZE, margin: float = 0.5, ignore: np.ndarray | None = None) -> SearchView:
     """Crop around the mask box (``margin`` x its size on each side) and resize to ``size`` px."""
     import cv2
 
@@ -70,6 +71,10 @@ def make_search_view(mask: np.ndarray, K: np.ndarray, image: np.ndarray | None =
     crop_mask = cv2.warpAffine(mask.astype(np.float32), A, (size, size), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR) > 0.5
     if not crop_mask.any():
         crop_mask = cv2.warpAffine(mask.astype(np.float32), A, (size, size), flags=cv2.INTER_LINEAR) > 0.25
+    crop_ignore = None
+    if ignore is not None:
+        crop_ignore = cv2.warpAffine(ignore.astype(np.float32), A, (size, size), flags=cv2.INTER_LINEAR) > 0.5
+        crop_ignore &= ~crop_mask
     crop_img = None
     if image is not None:
         crop_img = cv2.warpAffine(np.asarray(image, np.float32), A, (size, size), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
@@ -79,7 +84,7 @@ def make_search_view(mask: np.ndarray, K: np.ndarray, image: np.ndarray | None =
     Kc[0, 2] = (Kc[0, 2] - left) * scale
     Kc[1, 2] = (Kc[1, 2] - top) * scale
     box = (np.array([x0, y0, x1, y1]) - np.array([left, top, left, top])) * scale
-    return SearchView(K=Kc, mask=crop_mask, image=crop_img, box=box)
+    return SearchView(K=Kc, mask=crop_mask, image=crop_img, box=box, ignore=crop_ignore)
 
 
 def solve_placement(verts: np.ndarray, R: np.ndarray, K: np.ndarray, box: np.ndarray, s: float | None = None,
@@ -128,7 +133,7 @@ def _color_error(view: SearchView, verts_cam: np.ndarray, faces: np.ndarray, col
     """Mean L1 colour difference between the flat-coloured render and the image over their overlap (0..1)."""
     h, w = view.mask.shape
     r = render_mesh(verts_cam, faces, view.K, w, h, vertex_colors=colors)
-    both = r.alpha & view.mask
+    both = r.alpha & view.mask  # colours compared on visible object pixels only
     if both.sum() < 4:
         return 1.0
     return float(np.abs(r.rgb[both] - view.image[both]).mean())
@@ -139,7 +144,7 @@ def score_pose(view: SearchView, verts: np.ndarray, faces: np.ndarray, R, t, s, 
     h, w = view.mask.shape
     cam = s * verts @ np.asarray(R).T + t
     sil = silhouette(cam, faces, view.K, w, h)
-    iou = mask_iou(sil, view.mask)
+    iou = mask_iou(sil, view.mask, view.ignore)
     score = iou
     if colors is not None and view.image is not None:
         score = iou - COLOR_WEIGHT * _color_error(view, cam, faces, colors)
@@ -149,16 +154,18 @@ def score_pose(view: SearchView, verts: np.ndarray, faces: np.ndarray, R, t, s, 
 def search_pose(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, K: np.ndarray, *,
                 size_m: float | None = None, depth_m: float | None = None, image: np.ndarray | None = None,
                 colors: np.ndarray | None = None, n_rotations: int = 512, top_k: int = 32,
-                refine_steps: int = 3, n_refine: int = 5, rotations: np.ndarray | None = None, progress=None) -> PoseEstimate:
+                refine_steps: int = 3, n_refine: int = 5, rotations: np.ndarray | None = None, progress=None,
+                ignore: np.ndarray | None = None) -> PoseEstimate:
     """Best pose of a canonical mesh for an object mask.
 
     verts (V, 3) canonical (unit diagonal), faces (F, 3); give ``size_m`` (bbox diagonal, metres)
     or ``depth_m`` (object-centre depth).  ``colors`` (V, 3) and ``image`` (H, W, 3) switch on
     the colour term for the final candidates.  ``n_rotations`` >= 64 candidates (super-Fibonacci).
+    ``ignore`` (H, W) bool: pixels where the object may be hidden (the human mask), left out of the IoU.
     """
     if n_rotations < 1:
         raise ValueError("n_rotations must be >= 1")
-    view = make_search_view(mask, K, image)
+    view = make_search_view(mask, K, image, ignore=ignore)
     use_color = colors is not None and image is not None and _has_color_variation(colors)
     cands = uniform_rotations(n_rotations) if rotations is None else np.asarray(rotations)
     scored = []

@@ -63,7 +63,10 @@ def posed_gaussians(g: Gaussians, R: torch.Tensor, t: torch.Tensor, s: torch.Ten
     )
 
 
-def soft_iou(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def soft_iou(alpha: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Soft IoU of alpha (H, W) in [0, 1] with a {0, 1} mask; ``weight`` (H, W) zeroes ignored pixels."""
+    if weight is not None:
+        alpha, mask = alpha * weight, mask * weight
     inter = (alpha * mask).sum()
     return inter / (alpha.sum() + mask.sum() - inter).clamp_min(1e-6)
 
@@ -71,19 +74,21 @@ def soft_iou(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: np.ndarray, K: np.ndarray, *,
                     steps: int = 10, lr: float = 0.002, fix_depth: bool = False, seed: int = 0,
                     backend: str = "auto", mesh: tuple[np.ndarray, np.ndarray] | None = None,
-                    ) -> tuple[np.ndarray, np.ndarray, float, dict]:
+                    ignore: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float, dict]:
     """A few Adam steps on (rotation delta, t, log s) maximising soft IoU of the rendered alpha with ``mask``.
 
     g: canonical Gaussians; R (3, 3), t (3,), s: start pose; mask (H, W) bool; K (3, 3).
     fix_depth keeps t_z (a depth from the human / a depth map is trusted; the size adapts); otherwise
     the metric size s is kept and the depth adapts.
     mesh: (vertices (V, 3) canonical, faces (F, 3)) to judge the result by exact silhouette IoU.
+    ignore (H, W) bool: pixels left out of the IoU (where the human may occlude the object).
     Returns (R, t, s, info) — the start pose when refinement did not raise that IoU.
     """
     from stages.core.render import render
     from stages.object.pose_init import make_search_view
 
-    view = make_search_view(mask, K, size=REFINE_SIZE, margin=0.3)
+    view = make_search_view(mask, K, size=REFINE_SIZE, margin=0.3, ignore=ignore)
+    weight = None if view.ignore is None else torch.tensor(~view.ignore, dtype=torch.float32)
     Kc = torch.tensor(view.K, dtype=torch.float32)
     target = torch.tensor(view.mask, dtype=torch.float32)
     g = g.detach()
@@ -109,7 +114,7 @@ def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: 
         tk = t0 + delta
         sk = float(s) * torch.exp(dlogs)  # dlogs stays 0 unless the depth is fixed
         out = render(posed_gaussians(g, Rk, tk, sk), viewmat, Kc, w, h, backend=backend)
-        loss = 1.0 - soft_iou(out.alpha, target)
+        loss = 1.0 - soft_iou(out.alpha, target, weight)
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
@@ -124,16 +129,17 @@ def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: 
     info = {"steps": steps, "loss_first": round(losses[0], 4) if losses else None,
             "loss_last": round(losses[-1], 4) if losses else None, "accepted": True}
     if mesh is not None:
-        before = exact_iou(mesh[0], mesh[1], R, t, s, K, mask)
-        after = exact_iou(mesh[0], mesh[1], R_new, t_new, s_new, K, mask)
+        before = exact_iou(mesh[0], mesh[1], R, t, s, K, mask, ignore)
+        after = exact_iou(mesh[0], mesh[1], R_new, t_new, s_new, K, mask, ignore)
         info.update({"iou_before": round(before, 4), "iou_after": round(after, 4), "accepted": after > before})
         if after <= before:
             return np.asarray(R), np.asarray(t), float(s), info
     return R_new, t_new, s_new, info
 
 
-def exact_iou(mesh_verts: np.ndarray, faces: np.ndarray, R, t, s, K, mask) -> float:
+def exact_iou(mesh_verts: np.ndarray, faces: np.ndarray, R, t, s, K, mask, ignore=None) -> float:
+    """Rasterized silhouette IoU of the posed mesh with ``mask`` (``ignore`` pixels left out)."""
     from stages.object.raster import mask_iou, silhouette
 
     h, w = mask.shape
-    return mask_iou(silhouette(s * mesh_verts @ np.asarray(R).T + t, faces, K, w, h), mask)
+    return mask_iou(silhouette(s * mesh_verts @ np.asarray(R).T + t, faces, K, w, h), mask, ignore)

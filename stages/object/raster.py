@@ -111,8 +111,14 @@ def render_mesh(verts_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: 
     return MeshRender(rgb, inside, depth, face_id)
 
 
-def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two bool masks (1.0 when both are empty)."""
+def mask_iou(a: np.ndarray, b: np.ndarray, ignore: np.ndarray | None = None) -> float:
+    """Intersection over union of two bool masks (1.0 when both are empty).
+
+    ``ignore`` (bool, same shape): pixels left out of both counts, e.g. where the human may occlude the object.
+    """
+    if ignore is not None:
+        keep = ~ignore
+        a, b = a & keep, b & keep
     inter = np.logical_and(a, b).sum()
     union = np.logical_or(a, b).sum()
     return float(inter / union) if union else 1.0

@@ -216,7 +216,8 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     mesh_rel = "object/mesh.glb" if is_textured(canon) else "object/mesh.obj"
     save_mesh(canon, ctx.output(mesh_rel))
 
-    # ---- pose: rotation search with the metric size prior
+    # ---- pose: rotation search with the metric size prior; the human may hide part of the object
+    occluder = None if human is None else (human & ~mask)
     size_m = p.size_m if p.size_m is not None else size_for_object(object_word)
     info["size_source"] = "--size-m" if p.size_m is not None else f"table:{object_word or 'default'}"
     search_mesh = cluster_decimate(canon, SEARCH_MAX_FACES)
@@ -225,7 +226,7 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     colors = vertex_colors(search_mesh)
     with ctx.task("object rotation search", total=p.rotations) as task:
         est = search_pose(sv, sf, mask, K, size_m=size_m, image=image, colors=colors, n_rotations=p.rotations,
-                          progress=task.advance)
+                          progress=task.advance, ignore=occluder)
     R, t, s = est.R, est.t, est.s
     info.update({"search_iou": round(est.iou, 4), "candidates": p.rotations})
 
@@ -261,10 +262,10 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
         from stages.object.pose_refine import refine_pose_iou
 
         R, t, s, ref_info = refine_pose_iou(gauss, R, t, s, mask, K, steps=p.refine_steps,
-                                            fix_depth=depth_source != "size prior", mesh=(sv, sf))
+                                            fix_depth=depth_source != "size prior", mesh=(sv, sf), ignore=occluder)
         info["refine"] = ref_info
     full_sil = silhouette(s * np.asarray(view_mesh.vertices) @ R.T + t, np.asarray(view_mesh.faces), K, w, h)
-    info["mask_iou"] = round(mask_iou(full_sil, mask), 4)
+    info["mask_iou"] = round(mask_iou(full_sil, mask, occluder), 4)  # over pixels the human does not cover
     ctx.log.info("object pose: iou %.3f, depth %.3f m, size %.3f m (%s)", info["mask_iou"], t[2], s, depth_source)
 
     _write_gaussians(ctx, gauss)
@@ -348,7 +349,7 @@ def preview_image(image, canon, R, t, s, K, mask) -> np.ndarray:
 
 STAGE = Stage(
     name="init-object",
-    version="1",
+    version="2",
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json", "masks/human.png", "human/body.npz"),
     outputs=(MASK_OUT, GAUSSIANS_OUT, POSE_OUT, PREVIEW_OUT),
