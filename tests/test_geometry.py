@@ -150,6 +150,17 @@ def test_mesh_distance_fast_matches_reference_and_pcu(seed):
     np.testing.assert_allclose(fast.distance, d_pcu, atol=1e-9)
 
 
+def test_closest_on_mesh_max_distance_is_exact_below_it():
+    mesh = random_blob(0, subdiv=4)
+    pts = np.random.default_rng(2).normal(size=(2000, 3)) * 0.8
+    ref = pcu.closest_points_on_mesh(pts, mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64))[0]
+    capped = closest_on_mesh(pts, mesh, max_distance=0.05).distance
+    near = ref <= 0.05
+    assert near.sum() > 20 and (~near).sum() > 20
+    np.testing.assert_allclose(capped[near], ref[near], atol=1e-9)
+    assert (capped[~near] > 0.05).all()
+
+
 def test_nearest_distance_gradients_fast_vs_reference():
     mesh = random_blob(3)
     pts = torch.tensor(np.random.default_rng(0).normal(size=(64, 3)) * 0.7, requires_grad=True)

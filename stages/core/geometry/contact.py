@@ -26,10 +26,12 @@ NO_CONTACT_POLICIES = {
 
 def contact_vertices(human_verts: Any, object_mesh: Any, thresh: float = 0.05) -> np.ndarray:
     """(V,) bool: human vertices within ``thresh`` metres of the object surface (mesh-like or (Q,3) points)."""
-    pts = torch.as_tensor(np.asarray(human_verts.detach().cpu() if hasattr(human_verts, "detach") else human_verts))
-    with torch.no_grad():
-        d = nearest_distance(pts.double().reshape(-1, 3), object_mesh)
-    return (d < thresh).numpy()
+    pts = np.asarray(human_verts.detach().cpu() if hasattr(human_verts, "detach") else human_verts, np.float64)
+    pts = pts.reshape(-1, 3)
+    if isinstance(object_mesh, (np.ndarray, torch.Tensor)):
+        with torch.no_grad():
+            return (nearest_distance(torch.from_numpy(pts), object_mesh) < thresh).numpy()
+    return closest_on_mesh(pts, object_mesh, max_distance=thresh).distance < thresh
 
 
 def contact_f1(pred: np.ndarray, gt: np.ndarray, no_contact: str = "skip") -> dict:

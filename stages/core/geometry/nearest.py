@@ -135,8 +135,12 @@ def _closest_brute(points: np.ndarray, v: np.ndarray, f: np.ndarray, device: str
     return best
 
 
-def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 16) -> np.ndarray:
-    """Fast exact search: k nearest centroids, then a certified ball query for uncertain points.  -> (P,) int64."""
+def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 16,
+                    max_distance: float | None = None) -> np.ndarray:
+    """Fast exact search: k nearest centroids, then a certified ball query for uncertain points.  -> (P,) int64.
+
+    With ``max_distance`` the result is exact only where the true distance is <= max_distance
+    (elsewhere: some face farther than max_distance); far points then cost no ball query."""
     from scipy.spatial import cKDTree
 
     tris = v[f]  # (F, 3, 3)
@@ -155,10 +159,11 @@ def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 1
     best_d = d[np.arange(P), arg]
     if k == len(f):
         return best_face
-    uncertain = np.nonzero(dist_k[:, -1] <= best_d + r_max)[0]
+    reach = best_d if max_distance is None else np.minimum(best_d, max_distance)
+    uncertain = np.nonzero(dist_k[:, -1] <= reach + r_max)[0]
     if len(uncertain) == 0:
         return best_face
-    cand = tree.query_ball_point(points[uncertain], r=best_d[uncertain] + r_max + 1e-12, return_sorted=False)
+    cand = tree.query_ball_point(points[uncertain], r=reach[uncertain] + r_max + 1e-12, return_sorted=False)
     counts = np.array([len(c) for c in cand], dtype=np.int64)
     flat = np.fromiter((j for c in cand for j in c), dtype=np.int64, count=int(counts.sum()))
     owner = np.repeat(np.arange(len(uncertain)), counts)
@@ -169,16 +174,21 @@ def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 1
         dd[sl], _ = _closest_on_faces(points[uncertain[owner[sl]]], tris[flat[sl]])
     order = np.lexsort((dd, owner))  # by owner, then by distance
     first = np.r_[0, np.cumsum(counts)[:-1]]
-    has = counts > 0
-    best_face[uncertain[has]] = flat[order[first[has]]]
+    has = np.nonzero(counts > 0)[0]
+    ball_face, ball_d = flat[order[first[has]]], dd[order[first[has]]]
+    better = ball_d < best_d[uncertain[has]]  # (always true without max_distance, up to ties)
+    best_face[uncertain[has[better]]] = ball_face[better]
     return best_face
 
 
-def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree", device: str | torch.device = "cpu") -> ClosestOnMesh:
+def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree", device: str | torch.device = "cpu",
+                    max_distance: float | None = None) -> ClosestOnMesh:
     """Exact closest point on a triangle mesh for each query point (no gradients; numpy float64).
 
     points (P, 3); mesh: mesh-like.  ``method``: "kdtree" (fast on CPU) or "brute" (reference;
-    runs its all-pairs search on ``device``, so it is the fast path on CUDA).
+    runs its all-pairs search on ``device``, so it is the fast path on CUDA).  ``max_distance``
+    (kdtree only): distances above it are only guaranteed to be above it (much faster for
+    points far from a finely tessellated surface, e.g. for contact tests).
     """
     v, f = as_vf(mesh)
     pts = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points, dtype=np.float64)
@@ -190,7 +200,7 @@ def closest_on_mesh(points: Any, mesh: Any, method: str = "kdtree", device: str 
     if method == "brute":
         face = _closest_brute(pts, v, f, device)
     elif method == "kdtree":
-        face = _closest_kdtree(pts, v, f)
+        face = _closest_kdtree(pts, v, f, max_distance=max_distance)
     else:
         raise ValueError(f"closest_on_mesh: unknown method {method!r} (kdtree | brute)")
     d, q = _closest_on_faces(pts, v[f[face]])
