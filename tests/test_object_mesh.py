@@ -199,3 +199,21 @@ def test_fitting_gaussians_to_mesh_views_recovers_colours():
     assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:4])
     assert float((fit.rgb - truth.rgb).abs().mean()) < 0.6 * float((gray.rgb - truth.rgb).abs().mean())
     torch.testing.assert_close(fit.means, truth.means)
+
+
+@pytest.mark.parametrize("kind, aspect, n", [("box", 2.0, 8), ("box", (1.0, 2.0, 3.0), 4), ("box", (1.0, 1.0, 1.0), 24),
+                                             ("cylinder", 1.5, 72)])
+def test_primitive_symmetries_map_the_shape_onto_itself(kind, aspect, n):
+    from scipy.spatial import cKDTree
+
+    from stages.object.primitives import primitive_symmetries
+
+    m = primitive_mesh(kind, aspect, sections=36)
+    v = np.asarray(m.vertices)
+    group = primitive_symmetries(kind, aspect, n_continuous=36)
+    assert len(group) == n
+    tree = cKDTree(v)
+    for S in group:
+        assert abs(np.linalg.det(S) - 1) < 1e-9
+        d, _ = tree.query(v @ S.T)
+        assert d.max() < 1e-6

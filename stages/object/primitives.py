@@ -121,21 +121,36 @@ def primitive_mesh(kind: str, aspect: float | tuple[float, float, float] = 1.0, 
     return mesh
 
 
-def primitive_symmetries(kind: str, aspect: float = 1.0, n_continuous: int = 36) -> list[np.ndarray]:
-    """Rotations S (canonical frame) that map the primitive onto itself (for rotation errors).
+def primitive_symmetries(kind: str, aspect: float | tuple[float, float, float] = 1.0,
+                         n_continuous: int = 36) -> list[np.ndarray]:
+    """Rotations S (canonical frame) that map the primitive onto itself (for rotation errors modulo symmetry).
 
-    Box: 180 deg about each axis (+ 90 deg about y when the footprint is square, always here).
-    Cylinder: ``n_continuous`` rotations about y, each with and without a 180 deg flip about x.
-    Sphere: a dense sample is pointless; returns [] and callers should ignore rotation there.
+    Box: 180 deg about each axis, plus 90 deg turns about an axis whose two other extents are equal
+    (``aspect`` as for :func:`primitive_mesh`: mask aspect, or explicit extents).
+    Cylinder: ``n_continuous`` turns about y, each with and without a 180 deg flip about x.
+    Sphere: every rotation; returns [] and callers should not score its rotation.
     """
     from stages.object.pose import axis_angle_to_matrix
 
-    flips = [axis_angle_to_matrix(np.array(a) * np.pi) for a in ([1, 0, 0], [0, 1, 0], [0, 0, 1])]
+    if isinstance(aspect, (tuple, list, np.ndarray)):
+        e = np.asarray(aspect, np.float64).reshape(3)
+    else:
+        e = primitive_extents(kind, aspect) if kind in PRIMITIVE_KINDS else np.ones(3)
+    axes = np.eye(3)
     if kind == "box":
-        about_y = [axis_angle_to_matrix(np.array([0, k * np.pi / 2, 0])) for k in range(4)]
-        group = [Y @ F for Y in about_y for F in [np.eye(3), flips[0]]]
-        return group
+        group = [np.eye(3)] + [axis_angle_to_matrix(axes[i] * np.pi) for i in range(3)]
+        for i in range(3):
+            j, k = [x for x in range(3) if x != i]
+            if abs(e[j] - e[k]) < 1e-6 * max(e[j], e[k]):
+                quarter = axis_angle_to_matrix(axes[i] * np.pi / 2)
+                group += [quarter @ G for G in group]
+        uniq: list[np.ndarray] = []
+        for G in group:
+            if not any(np.abs(G - U).max() < 1e-9 for U in uniq):
+                uniq.append(G)
+        return uniq
     if kind == "cylinder":
         about_y = [axis_angle_to_matrix(np.array([0, 2 * np.pi * k / n_continuous, 0])) for k in range(n_continuous)]
-        return [Y @ F for Y in about_y for F in [np.eye(3), flips[0]]]
+        flip = axis_angle_to_matrix(np.array([np.pi, 0, 0]))
+        return [Y @ F for Y in about_y for F in (np.eye(3), flip)]
     return []
