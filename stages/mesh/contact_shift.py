@@ -130,9 +130,10 @@ def _handles(verts: np.ndarray, gauss: np.ndarray, contact: np.ndarray, radius: 
     return np.unique(np.r_[nearest_vertex, own]).astype(np.int64)
 
 
-def _targets(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, gap: float):
-    """Closest surface points, pushed ``gap`` out along the face normal.  -> (targets (N,3), distances (N,))."""
-    hit = closest_on_mesh(points, (verts, faces))
+def _targets(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, gap: float, max_distance: float):
+    """Closest surface points, pushed ``gap`` out along the face normal.  -> (targets (N,3), distances (N,));
+    distances above ``max_distance`` are only known to be above it."""
+    hit = closest_on_mesh(points, (verts, faces), max_distance=max_distance)
     tri = verts[faces[hit.face]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
@@ -163,7 +164,7 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
 
     new_o = object_v.copy()
     if len(oh):
-        target, dist = _targets(object_v[oh], human_v, human_f, p.gap)
+        target, dist = _targets(object_v[oh], human_v, human_f, p.gap, p.max_shift)
         ok = dist <= p.max_shift
         info["object_handles_skipped"] = int((~ok).sum())
         oh = oh[ok]
@@ -172,7 +173,7 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         info["object_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     new_h = human_v.copy()
     if len(hh) and p.human_shift > 0:
-        target, dist = _targets(human_v[hh], new_o, object_f, p.gap)
+        target, dist = _targets(human_v[hh], new_o, object_f, p.gap, p.max_shift)
         ok = dist <= p.max_shift
         info["human_handles_skipped"] = int((~ok).sum())
         hh = hh[ok]
