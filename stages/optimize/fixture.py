@@ -78,7 +78,7 @@ def place_in_right_hand(body, params, mesh, s: float, R: np.ndarray) -> np.ndarr
 
 def make_hoi_workspace(ws: Path, size: int = 128, n_human: int = 8000, n_object: int = 3000, s: float = 0.3,
                        perturb_m: float = 0.15, perturb_deg: float = 20.0, seed: int = 0,
-                       fov_deg: float = 45.0) -> FixtureTruth:
+                       fov_deg: float = 45.0, render_backend: str = "auto") -> FixtureTruth:
     """Write a complete optimize-ready workspace into ``ws`` and return the truth."""
     from stages.core.body import load_body_model
     from stages.core.body.human_gaussians import HumanGaussians
@@ -116,7 +116,8 @@ def make_hoi_workspace(ws: Path, size: int = 128, n_human: int = 8000, n_object:
 
         g = Gaussians.cat([human, world_obj])
         groups = torch.cat([torch.zeros(len(human), dtype=torch.long), torch.ones(len(world_obj), dtype=torch.long)])
-        out = render(g, torch.eye(4), cam.K, size, size, background=torch.as_tensor(bg), groups=groups, n_groups=2)
+        out = render(g, torch.eye(4), cam.K, size, size, background=torch.as_tensor(bg), groups=groups, n_groups=2,
+                     backend=render_backend)
     write_rgb(ws / "input.png", out.rgb.numpy())
     (ws / "camera.json").write_text(json.dumps({**cam.to_dict(), "source": "synthetic"}, indent=2) + "\n")
     caption = {"object": "block", "holistic": HOLISTIC, "contact": ["right hand"], "raw": {}, "backend": "synthetic"}

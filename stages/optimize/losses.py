@@ -15,10 +15,17 @@ CONTACT_TAU = 0.10  # metres (paper: τ = 10 cm)
 
 @dataclass
 class LossWeights:
+    """Term weights.  The paper sums the terms unweighted; its magnitudes depend on the
+    implementation, so tehor's defaults were calibrated on the synthetic check
+    (tests/test_optimize_synthetic.py): with image-space MSEs (~1e-2) and metric contact (~2e-2 m,
+    gradient up to ~1 per metre), an unweighted contact term drags the object into the hand it
+    overlaps and the silhouettes cannot pull it back; at 0.01 it only acts where the images are
+    ambiguous (depth).  Collision is the per-point mean penetration depth (both ways)."""
+
     rgb: float = 1.0
     mask: float = 1.0
     appr: float = 1.0
-    contact: float = 1.0
+    contact: float = 0.01
     collision: float = 1.0
     relation: float = 0.0
 

@@ -67,7 +67,7 @@ class OptimizeParams:
     w_rgb: float = 1.0
     w_mask: float = 1.0
     w_appr: float = 1.0
-    w_contact: float = 1.0
+    w_contact: float = 0.01
     w_collision: float = 1.0
     w_relation: float = 1.0
     relation: str = "off"  # on | off

@@ -1,0 +1,161 @@
+"""`tehor optimize` end to end on a tiny synthetic workspace: outputs, guidance backends on tiny
+random-weight models (gradients reach human pose, object pose and colours), resume, Ctrl-C, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from stages.base import StageContext, UsageError
+
+SIZE = 40
+
+
+@pytest.fixture(scope="module")
+def base_ws(tmp_path_factory):
+    from stages.optimize.fixture import make_hoi_workspace
+
+    ws = tmp_path_factory.mktemp("hoi_stage") / "ws"
+    make_hoi_workspace(ws, size=SIZE, n_human=1200, n_object=300)
+    return ws
+
+
+@pytest.fixture
+def ws(base_ws, tmp_path):
+    dst = tmp_path / "ws"
+    shutil.copytree(base_ws, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory):
+    pytest.importorskip("diffusers")
+    from stages.core.guidance.tiny import make_tiny_clip, make_tiny_sd
+
+    root = tmp_path_factory.mktemp("hf")
+    return {"sds": make_tiny_sd(root / "sd"), "clip": make_tiny_clip(root / "clip")}
+
+
+def _params(**kw):
+    from stages.optimize.stage import OptimizeParams
+
+    base = dict(steps=3, resolution=SIZE, turntable_frames=2, checkpoint_every=0, sdf_every=2)
+    base.update(kw)
+    return OptimizeParams(**base)
+
+
+def _run(ws, tmp_path, **kw):
+    from stages.optimize.stage import STAGE
+
+    out = tmp_path / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    ctx = StageContext(ws=ws, out=out, stage="optimize")
+    return STAGE.run(ctx, _params(**kw)), out
+
+
+def test_stage_writes_every_output(ws, tmp_path):
+    from stages.core.body.params import BodyParams
+    from stages.core.ply import read_ply
+    from stages.object.pose import load_object_pose
+    from stages.optimize.stage import OUTPUTS
+
+    res, out = _run(ws, tmp_path, backend="none")
+    assert res.backend == "none" and "without L_appr" in res.info["note"]
+    for rel in OUTPUTS:
+        assert (out / rel).is_file(), rel
+    assert len(list((out / "optimize/renders").glob("novel_*.png"))) == 4
+    R, t, s = load_object_pose(out / "optimize/object_pose.json")
+    assert s > 0
+    assert len(read_ply(out / "optimize/human.ply")) == 1200 and len(read_ply(out / "optimize/object.ply")) == 300
+    BodyParams.load(out / "optimize/body.npz")
+    rows = (out / "optimize/losses.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[0].startswith("step,rgb,mask,appr,contact,collision")
+    assert not (ws / ".tehor-resume/optimize.pt").exists()
+
+
+@pytest.mark.parametrize("kind", ["sds", "clip"])
+def test_guidance_gradients_reach_pose_and_colours(ws, tiny_models, kind):
+    from stages.core.guidance import load_guidance
+    from stages.optimize.loop import OptimConfig, Optimization
+    from stages.optimize.losses import LossWeights
+    from stages.optimize.stage import OptimizeParams, load_inputs
+
+    ctx = StageContext(ws=ws, out=ws / "unused", stage="optimize")
+    loaded = load_inputs(ctx, OptimizeParams(), SIZE)
+    model = {"sd_model" if kind == "sds" else "clip_model": tiny_models[kind]}
+    g = load_guidance(kind, loaded.targets.prompt, **model)
+    weights = LossWeights(rgb=0, mask=0, appr=1, contact=0, collision=0)
+    loop = Optimization(loaded.scene, loaded.targets, OptimConfig(weights=weights, novel_size=32, upper_body_prob=0.0,
+                                                                  seed=1), g)
+    terms, info = loop.losses(loop.scene.forward(), 0)
+    assert terms["appr"].requires_grad and float(terms["appr"].detach()) > 0
+    terms["appr"].backward()
+    sc = loop.scene
+    for name, t in {"body pose": sc.params.pose, "object t": sc.pose.t, "object rot": sc.pose.rot6d,
+                    "human rgb": sc.human.rgb, "object rgb": sc.object.rgb}.items():
+        assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0, name
+
+
+@pytest.mark.parametrize("kind", ["sds", "clip"])
+def test_stage_runs_with_guidance_backends(ws, tmp_path, tiny_models, kind):
+    model = {"sd_model": str(tiny_models["sds"])} if kind == "sds" else {"clip_model": str(tiny_models["clip"])}
+    res, out = _run(ws, tmp_path, backend="auto", steps=2, **model)
+    assert res.backend == kind
+    hist = (out / "optimize/losses.csv").read_text().splitlines()
+    header = hist[0].split(",")
+    appr = [float(r.split(",")[header.index("appr")]) for r in hist[1:]]
+    assert all(a > 0 for a in appr)
+
+
+def test_resume_after_interrupt_matches_uninterrupted_run(ws, tmp_path, monkeypatch):
+    from stages.optimize import loop as loop_mod
+
+    ref, ref_out = _run(ws, tmp_path, backend="none", steps=4, checkpoint_every=2)
+    ref_pose = json.loads((ref_out / "optimize/object_pose.json").read_text())
+
+    real_step = loop_mod.Optimization.step
+
+    def interrupted_step(self):
+        if self.step_index == 3:
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(loop_mod.Optimization, "step", interrupted_step)
+    with pytest.raises(KeyboardInterrupt):
+        _run(ws, tmp_path, backend="none", steps=4, checkpoint_every=2)
+    ck = torch.load(ws / ".tehor-resume/optimize.pt", weights_only=False)
+    assert ck["step"] == 3
+    monkeypatch.setattr(loop_mod.Optimization, "step", real_step)
+    res, out = _run(ws, tmp_path, backend="none", steps=4, checkpoint_every=2, resume=True)
+    assert res.info["resumed_from"] == 3
+    assert json.loads((out / "optimize/object_pose.json").read_text()) == ref_pose
+    assert _losses(out) == _losses(ref_out)
+    # a resume with different settings is refused in one line
+    (ws / ".tehor-resume").mkdir(exist_ok=True)
+    shutil.copy(out / "optimize/checkpoint.pt", ws / ".tehor-resume/optimize.pt")
+    with pytest.raises(UsageError, match="different settings .*w_mask"):
+        _run(ws, tmp_path, backend="none", steps=4, w_mask=2.0, resume=True)
+
+
+def _losses(out):
+    import csv
+
+    with open(out / "optimize/losses.csv") as fh:
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(fh)]
+
+
+def test_bad_inputs_give_one_line_errors(ws, tmp_path):
+    with pytest.raises(UsageError, match="--steps"):
+        _run(ws, tmp_path, steps=0)
+    with pytest.raises(UsageError, match="--guidance clip needs --clip-model"):
+        _run(ws, tmp_path, backend="clip")
+    (ws / "object/pose.json").write_text("{not json")
+    with pytest.raises(UsageError, match="pose.json"):
+        _run(ws, tmp_path, backend="none")
+    (ws / "masks/human.png").unlink()
+    with pytest.raises(UsageError, match="masks/human.png"):
+        _run(ws, tmp_path, backend="none")
