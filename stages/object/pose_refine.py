@@ -15,6 +15,7 @@ from stages.core.gaussians import Gaussians
 
 REFINE_SIZE = 96
 MAX_GAUSSIANS = 4000
+REFINE_GAUSSIANS = 3000  # what init-object builds for refinement (tuned on the fixture: see bench/object_pose.py)
 
 
 def axis_angle_to_matrix_t(v: torch.Tensor) -> torch.Tensor:

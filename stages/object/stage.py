@@ -182,8 +182,6 @@ def _similarity_about_camera(t: np.ndarray, s: float, k: float) -> tuple[np.ndar
 
 
 def run(ctx: StageContext, p: ObjectParams) -> StageResult:
-    import torch
-
     from stages.core.camera import Camera
     from stages.core.mesh_io import cluster_decimate, is_textured, save_mesh, vertex_colors
     from stages.object.object_gaussians import mesh_to_gaussians
@@ -245,10 +243,18 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
         info["contact_depth_m"] = round(zc, 4)
     info["depth_source"] = depth_source
 
-    # ---- object Gaussians (canonical), coloured from the mesh or the image's visible pixels
+    # ---- refinement through the Gaussian renderer (mask IoU), on a small Gaussian set of the search mesh
+    if p.refine_steps > 0:
+        from stages.object.pose_refine import REFINE_GAUSSIANS, refine_pose_iou
+
+        coarse = mesh_to_gaussians(search_mesh, n=REFINE_GAUSSIANS, seed=p.seed)
+        R, t, s, ref_info = refine_pose_iou(coarse, R, t, s, mask, K, steps=p.refine_steps,
+                                            fix_depth=depth_source != "size prior", mesh=(sv, sf), ignore=occluder)
+        info["refine"] = ref_info
+
+    # ---- object Gaussians (canonical), coloured from the mesh or, at the final pose, the image's visible pixels
     gauss = mesh_to_gaussians(canon, n=p.n_gaussians, image=image, K=K, pose=(R, t, s), mask=mask,
                               placement=p.placement, seed=p.seed)
-
     if p.fit_views > 0:
         from stages.object.object_gaussians import fit_gaussians_to_mesh
 
@@ -257,13 +263,6 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
                                                       seed=p.seed, progress=task.advance)
         info["fit"] = {"views": p.fit_views, "loss_first": round(fit_losses[0], 4), "loss_last": round(fit_losses[-1], 4)}
 
-    # ---- refinement through the Gaussian renderer (mask IoU)
-    if p.refine_steps > 0:
-        from stages.object.pose_refine import refine_pose_iou
-
-        R, t, s, ref_info = refine_pose_iou(gauss, R, t, s, mask, K, steps=p.refine_steps,
-                                            fix_depth=depth_source != "size prior", mesh=(sv, sf), ignore=occluder)
-        info["refine"] = ref_info
     full_sil = silhouette(s * np.asarray(view_mesh.vertices) @ R.T + t, np.asarray(view_mesh.faces), K, w, h)
     info["mask_iou"] = round(mask_iou(full_sil, mask, occluder), 4)  # over pixels the human does not cover
     ctx.log.info("object pose: iou %.3f, depth %.3f m, size %.3f m (%s)", info["mask_iou"], t[2], s, depth_source)
@@ -272,7 +271,6 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     save_object_pose(ctx.output(POSE_OUT), R, t, s, source=backend, depth_source=depth_source,
                      mask_iou=info["mask_iou"], mesh=mesh_rel)
     ctx.write_image(PREVIEW_OUT, preview_image(image, view_mesh, R, t, s, K, mask))
-    del torch
     return StageResult(backend=backend, info=info)
 
 
