@@ -21,7 +21,7 @@ from stages.core.body.rotations import (
     quat_multiply,
     quat_to_matrix,
 )
-from stages.core.body.skinning import blend_quats, blend_quats_dense, densify, lbs, lbs_dense, sparsify
+from stages.core.body.skinning import blend_quats, blend_quats_reference, densify, lbs, lbs_reference, sparsify
 from stages.core.body.vocabulary import CENTRAL, PARTS, mirror, normalize_part
 
 anny_body = pytest.fixture(scope="session")(fixtures_human.anny)
@@ -52,8 +52,8 @@ def test_sparse_lbs_matches_dense_forward_and_gradients():
     T[:, :3, 3] = torch.randn(J, 3)
     T.requires_grad_(True)
     pts = torch.randn(N, 3, requires_grad=True)
-    a = lbs(pts, w, idx, T)
-    b = lbs_dense(pts, densify(w, idx, J), T)
+    a = lbs(pts, densify(w, idx, J), T)
+    b = lbs_reference(pts, w, idx, T)
     assert torch.allclose(a, b, atol=1e-5)
     g = torch.randn_like(a)
     ga = torch.autograd.grad((a * g).sum(), (pts, T))
@@ -62,7 +62,7 @@ def test_sparse_lbs_matches_dense_forward_and_gradients():
         assert torch.allclose(x, y, atol=1e-5)
     from stages.core.body.skinning import bone_quats
 
-    qa, qb = blend_quats(w, idx, bone_quats(T)), blend_quats_dense(densify(w, idx, J), bone_quats(T))
+    qa, qb = blend_quats(densify(w, idx, J), bone_quats(T)), blend_quats_reference(w, idx, bone_quats(T))
     assert torch.allclose(qa, qb, atol=1e-6)
     ga = torch.autograd.grad((qa * g[:, :1]).sum(), T)[0]
     gb = torch.autograd.grad((qb * g[:, :1]).sum(), T)[0]

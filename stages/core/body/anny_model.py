@@ -126,8 +126,16 @@ class AnnyBody(BodyModel):
         m = self._anny
         dtype = torch.float32
         empty = torch.zeros(1, 0, dtype=dtype)
-        coeffs = m._get_phenotype_blendshape_coefficients(shape.to(dtype)[None], empty, empty)
-        rest = m.get_rest_model(coeffs)
+        rest = None
+        constant = not (shape.requires_grad and torch.is_grad_enabled())
+        cached = getattr(self, "_rest_cache", None)
+        if constant and cached is not None and torch.equal(cached[0], shape.detach().to(dtype)):
+            rest = cached[1]  # same constant shape as last call: reuse the (costly) rest model
+        if rest is None:
+            coeffs = m._get_phenotype_blendshape_coefficients(shape.to(dtype)[None], empty, empty)
+            rest = m.get_rest_model(coeffs)
+            if constant:
+                self._rest_cache = (shape.detach().to(dtype).clone(), {k: v.detach() for k, v in rest.items()})
         C = self._C
         rot = axis_angle_to_matrix(pose[1:] @ C)  # body-frame axis-angle -> Anny axes: r_anny = C^T r
         J = self.n_bones

@@ -28,17 +28,18 @@ from stages.core.body.params import BodyOutput, BodyParams
 from stages.core.body.rotations import matrix_to_quat, quat_multiply
 from stages.core.body.skinning import (
     blend_quats,
-    blend_quats_dense,
+    blend_quats_reference,
     bone_quats,
     densify,
     lbs,
-    lbs_dense,
+    lbs_reference,
     sparsify,
 )
 from stages.core.gaussians import Gaussians
 
 BINDING_VERSION = 1
 DEFAULT_N = 40_000
+_SMOOTHED: dict[tuple[int, int], torch.Tensor] = {}  # (id(body), iterations) -> smoothed (V, J) weights
 ATTRIBUTES = ("offsets", "quats", "log_scales", "opacity_logits", "rgb")
 
 
@@ -49,11 +50,12 @@ def smooth_vertex_weights(dense: torch.Tensor, faces: torch.Tensor, fixed: torch
     edges = torch.cat([edges, edges.flip(1)])
     loops = torch.arange(V)[:, None].expand(V, 2)
     edges = torch.unique(torch.cat([edges, loops]), dim=0)
-    deg = torch.zeros(V).index_add_(0, edges[:, 0], torch.ones(edges.shape[0]))
+    vals = torch.ones(edges.shape[0])
+    deg = torch.zeros(V).index_add_(0, edges[:, 0], vals)
+    A = torch.sparse_coo_tensor(edges.T, vals / deg[edges[:, 0]], (V, V), check_invariants=False).coalesce().to_sparse_csr()
     w = dense.clone()
     for _ in range(iterations):
-        mean = torch.zeros_like(w).index_add_(0, edges[:, 0], w[edges[:, 1]]) / deg[:, None]
-        w = torch.where(fixed[:, None], dense, mean)
+        w = torch.where(fixed[:, None], dense, A @ w)
     return w / w.sum(1, keepdim=True).clamp_min(1e-12)
 
 
@@ -160,22 +162,32 @@ class HumanGaussians:
         return Gaussians(self.surface_points(rest) + self.offsets, self.quats, self.log_scales, self.opacity_logits,
                          self.rgb, self.sh_rest)
 
+    @property
+    def dense_weights(self) -> torch.Tensor:
+        """(N, J) dense skinning weights, cached while ``skin_weights`` / ``skin_indices`` are unchanged."""
+        key = (id(self.skin_weights), id(self.skin_indices))
+        if getattr(self, "_dense_key", None) != key:
+            self._dense = densify(self.skin_weights, self.skin_indices, self.body.n_bones)
+            self._dominant = self.skin_indices.gather(1, self.skin_weights.argmax(1, keepdim=True))[:, 0]
+            self._dense_key = key
+        return self._dense
+
     def posed(self, params: BodyParams, out: BodyOutput | None = None) -> Gaussians:
         """World-space Gaussians for ``params`` (pass ``out = body.forward(params)`` to reuse it)."""
         out = self.body.forward(params) if out is None else out
         x = self.surface_points(out.rest_vertices) + self.offsets
-        means = lbs(x, self.skin_weights, self.skin_indices, out.bone_transforms)
-        q = blend_quats(self.skin_weights, self.skin_indices, bone_quats(out.bone_transforms))
+        dense = self.dense_weights
+        means = lbs(x, dense, out.bone_transforms)
+        q = blend_quats(dense, bone_quats(out.bone_transforms), self._dominant)
         quats = quat_multiply(q, self.quats / self.quats.norm(dim=-1, keepdim=True).clamp_min(1e-12))
         return Gaussians(means, quats, self.log_scales, self.opacity_logits, self.rgb, self.sh_rest)
 
     def posed_reference(self, params: BodyParams) -> Gaussians:
-        """Slow reference of :meth:`posed` with dense (N, J) skinning weights (for tests)."""
+        """Slow reference of :meth:`posed` from the sparse weights, per point (for tests)."""
         out = self.body.forward(params)
-        dense = densify(self.skin_weights, self.skin_indices, self.body.n_bones)
         x = self.surface_points(out.rest_vertices) + self.offsets
-        means = lbs_dense(x, dense, out.bone_transforms)
-        q = blend_quats_dense(dense, bone_quats(out.bone_transforms))
+        means = lbs_reference(x, self.skin_weights, self.skin_indices, out.bone_transforms)
+        q = blend_quats_reference(self.skin_weights, self.skin_indices, bone_quats(out.bone_transforms))
         quats = quat_multiply(q, self.quats / self.quats.norm(dim=-1, keepdim=True).clamp_min(1e-12))
         return Gaussians(means, quats, self.log_scales, self.opacity_logits, self.rgb, self.sh_rest)
 
@@ -251,8 +263,11 @@ def barycentric(p: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
 def bind_weights(body: BodyModel, face_ids: torch.Tensor, bary: torch.Tensor, smooth_iterations: int = 10,
                  k: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
     """Anchor skinning weights (N, K) and bone ids (N, K): smoothed vertex weights (hands/face kept) interpolated."""
-    dense = densify(body.skin_weights, body.skin_indices, body.n_bones)
-    smooth = smooth_vertex_weights(dense, body.faces, body.rigid_weight_vertices, smooth_iterations)
+    key = (id(body), smooth_iterations)
+    smooth = _SMOOTHED.get(key)
+    if smooth is None:
+        dense = densify(body.skin_weights, body.skin_indices, body.n_bones)
+        smooth = _SMOOTHED[key] = smooth_vertex_weights(dense, body.faces, body.rigid_weight_vertices, smooth_iterations)
     corner = body.faces[face_ids]  # (N, 3)
     anchor = (bary[:, :, None] * smooth[corner]).sum(1)  # (N, J)
     return sparsify(anchor, k)

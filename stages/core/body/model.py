@@ -16,7 +16,7 @@ import torch
 from stages.core.body.params import BodyOutput, BodyParams
 from stages.core.body.parts import part_sets
 from stages.core.body.rotations import axis_angle_to_matrix
-from stages.core.body.skinning import lbs
+from stages.core.body.skinning import densify, lbs
 from stages.core.body.vocabulary import PARTS, normalize_part
 
 # COCO-17 keypoint names in COCO order.
@@ -130,12 +130,17 @@ class BodyModel:
         c = self._canonical(params.pose, params.shape, params.extra)
         G = rigid(axis_angle_to_matrix(params.global_orient), params.transl)
         T = G @ c["transforms"]
-        vertices = lbs(c["skin_vertices"], self.skin_weights, self.skin_indices, T)
+        vertices = lbs(c["skin_vertices"], self.dense_skin_weights, T)
         heads = (T[:, :3, :3] @ c["rest_joints"][:, :, None]).squeeze(-1) + T[:, :3, 3]
         joints = torch.cat([heads, vertices[self.landmark_vertices]], 0)
         return BodyOutput(vertices=vertices, joints=joints, bone_transforms=T, rest_vertices=c["rest_vertices"])
 
     __call__ = forward
+
+    @cached_property
+    def dense_skin_weights(self) -> torch.Tensor:
+        """(V, J) dense skinning weights (for the matmul LBS fast path)."""
+        return densify(self.skin_weights, self.skin_indices, self.n_bones)
 
     def joint_index(self, name: str) -> int:
         """Row of ``BodyOutput.joints`` for a generic name ("left_wrist") or a model bone name."""

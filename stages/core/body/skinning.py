@@ -1,10 +1,12 @@
-"""Linear blend skinning with sparse per-point bone weights (fast path) and a dense reference.
+"""Linear blend skinning: a dense-matmul fast path and a per-point sparse reference.
 
-``transforms`` (J, 4, 4) map canonical (rest) points to posed space.  Sparse weights are
-``indices`` (N, K) int64 bone ids with ``weights`` (N, K) that sum to 1 per point (unused slots
-have weight 0).  Rotations of Gaussians are skinned by blending the bones' quaternions (sign
-aligned to the dominant bone, then normalized): for points driven by one bone this is exactly
-that bone's rotation, and it stays a proper rotation where LBS matrices would shear.
+``transforms`` (J, 4, 4) map canonical (rest) points to posed space.  Weights are stored sparse
+(``weights`` (N, K) summing to 1, bone ``indices`` (N, K) int64; unused slots weigh 0) and
+densified once (:func:`densify`, (N, J)) for the fast path: one (N, J) x (J, 12) matrix product
+blends the transforms (on CPU this is ~15x faster forward+backward than gathering K transforms per
+point, whose backward is a scatter).  Rotations of Gaussians are skinned by blending the bones'
+quaternions (sign aligned to the point's dominant bone, then normalized): for points driven by one
+bone this is exactly that bone's rotation, and it stays a proper rotation where LBS matrices shear.
 """
 
 from __future__ import annotations
@@ -14,22 +16,25 @@ import torch
 from stages.core.body.rotations import matrix_to_quat
 
 
-def blend_transforms(weights: torch.Tensor, indices: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-    """Per-point blended affine transforms: (N, K), (N, K), (J, 4, 4) -> (N, 3, 4)."""
-    gathered = transforms[:, :3, :][indices]  # (N, K, 3, 4)
-    return (weights[..., None, None] * gathered).sum(1)
+def blend_transforms(dense_weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Per-point blended affine transforms: (N, J), (J, 4, 4) -> (N, 3, 4)."""
+    J = transforms.shape[0]
+    return (dense_weights @ transforms[:, :3, :].reshape(J, 12)).reshape(-1, 3, 4)
 
 
-def lbs(points: torch.Tensor, weights: torch.Tensor, indices: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-    """Skin (N, 3) canonical points with sparse weights (N, K) / indices (N, K) -> (N, 3) posed."""
-    A = blend_transforms(weights, indices, transforms)
-    return (A[..., :3] @ points[..., None]).squeeze(-1) + A[..., 3]
+def lbs(points: torch.Tensor, dense_weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Skin (N, 3) canonical points with dense weights (N, J) -> (N, 3) posed (fast path)."""
+    A = blend_transforms(dense_weights, transforms)
+    return (A[..., :3] * points[:, None, :]).sum(-1) + A[..., 3]
 
 
-def lbs_dense(points: torch.Tensor, dense_weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-    """Reference LBS with dense weights (N, J): (N, 3) -> (N, 3).  Slow but obviously right."""
-    A = torch.einsum("nj,jab->nab", dense_weights, transforms[:, :3, :])
-    return torch.einsum("nab,nb->na", A[..., :3], points) + A[..., 3]
+def lbs_reference(points: torch.Tensor, weights: torch.Tensor, indices: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Reference LBS from sparse weights: sum_k w_k (R_k p + t_k), one slot at a time."""
+    out = torch.zeros_like(points)
+    for k in range(weights.shape[1]):
+        T = transforms[indices[:, k]]  # (N, 4, 4)
+        out = out + weights[:, k, None] * ((T[:, :3, :3] @ points[:, :, None]).squeeze(-1) + T[:, :3, 3])
+    return out
 
 
 def densify(weights: torch.Tensor, indices: torch.Tensor, n_bones: int) -> torch.Tensor:
@@ -52,24 +57,25 @@ def bone_quats(transforms: torch.Tensor) -> torch.Tensor:
     return matrix_to_quat(transforms[:, :3, :3])
 
 
-def blend_quats(weights: torch.Tensor, indices: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
-    """Blend bone quaternions (J, 4) per point with sparse weights -> (N, 4) unit wxyz.
+def blend_quats(dense_weights: torch.Tensor, quats: torch.Tensor, dominant: torch.Tensor | None = None) -> torch.Tensor:
+    """Blend bone quaternions (J, 4) per point with dense weights (N, J) -> (N, 4) unit wxyz (fast path).
 
-    Each bone's quaternion is flipped into the hemisphere of the point's dominant bone (slot of
-    largest weight) before the weighted sum, so q and -q blend consistently.
+    Each bone's quaternion is flipped into the hemisphere of the point's dominant bone (``dominant``
+    (N,) bone ids, default the argmax weight) before the weighted sum, so q and -q blend consistently.
     """
+    if dominant is None:
+        dominant = dense_weights.argmax(1)
+    ref = quats[dominant]  # (N, 4)
+    sign = torch.where(ref @ quats.T < 0, -1.0, 1.0).to(quats.dtype)  # (N, J)
+    blended = (dense_weights * sign) @ quats
+    return blended / blended.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def blend_quats_reference(weights: torch.Tensor, indices: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
+    """Reference of :func:`blend_quats` from sparse weights, gathering each point's K quaternions."""
     q = quats[indices]  # (N, K, 4)
     dominant = weights.argmax(1)
     ref = q.gather(1, dominant[:, None, None].expand(-1, 1, 4))  # (N, 1, 4)
     sign = torch.where((q * ref).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q.dtype)
     blended = (weights[..., None] * sign * q).sum(1)
-    return blended / blended.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
-def blend_quats_dense(dense_weights: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
-    """Reference of :func:`blend_quats` with dense weights (N, J) -> (N, 4)."""
-    dominant = dense_weights.argmax(1)
-    ref = quats[dominant]  # (N, 4)
-    sign = torch.where(ref @ quats.T < 0, -1.0, 1.0).to(quats.dtype)  # (N, J)
-    blended = (dense_weights * sign) @ quats
     return blended / blended.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -142,6 +142,12 @@ class SmplxBody(BodyModel):
         return {"transforms": transforms, "rest_vertices": (v_shaped - j0) @ C.T,
                 "skin_vertices": (v_posed - j0) @ C.T, "rest_joints": (J - j0) @ C.T}
 
+    def native_to_canonical(self, points: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
+        """(P, 3) points in SMPL-X's own rest frame (Y-up, pelvis not at the origin) -> body frame."""
+        shape = self.default_shape if shape is None else shape
+        _, J = self._shaped(shape, self.default_extra())
+        return (points - J[0]) @ self._C.T
+
     def _part_labels(self):
         rest = self.rest_vertices()
         J = (self.J_regressor @ (rest))

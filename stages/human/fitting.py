@@ -1,0 +1,282 @@
+"""Fit a body model to 2D keypoints and a silhouette (paper §3.2, embedded backend).
+
+Objective (camera = OpenCV pinhole from camera.json, world = camera frame):
+  robust keypoint reprojection (Geman-McClure on residuals normalized by the person's size,
+  confidence weighted) + silhouette soft-IoU of the rendered body Gaussians vs the mask (on a
+  crop around the person) + pose prior (L2 on the fitted bones, stronger on spine/neck) + hinge
+  priors (elbows/knees bend one way about one axis) + shape prior (towards the average body).
+Schedule: a standing start (rest pose, average shape, facing the camera or away from it from the
+shoulder/hip order, depth from torso lengths), then ``global_steps`` of orientation+translation on
+torso keypoints, then ``steps`` of everything, the last ``silhouette_steps`` with the silhouette.
+Adam with exponential learning-rate decay.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from stages.core.body import COCO17, BodyModel, BodyParams, HumanGaussians
+from stages.core.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from stages.core.camera import Camera
+
+FIT_JOINTS = ("spine1", "spine2", "spine3", "neck", "head", "left_collar", "right_collar", "left_shoulder",
+              "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip",
+              "left_knee", "right_knee", "left_ankle", "right_ankle")
+PRIOR_WEIGHT = {"spine1": 4.0, "spine2": 4.0, "spine3": 4.0, "neck": 3.0, "head": 3.0, "left_collar": 6.0,
+                "right_collar": 6.0, "left_wrist": 2.0, "right_wrist": 2.0, "left_ankle": 2.0, "right_ankle": 2.0}
+# (joint, child joint whose direction defines the limb, flexion sign: elbows bend forward = negative angle
+#  about n = limb x back; knees bend backward = positive angle)
+HINGES = (("left_elbow", "left_wrist", -1.0), ("right_elbow", "right_wrist", -1.0),
+          ("left_knee", "left_ankle", 1.0), ("right_knee", "right_ankle", 1.0))
+TORSO = [COCO17.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
+FACE = [COCO17.index(n) for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
+
+
+@dataclass
+class FitConfig:
+    steps: int = 150  # after the multi-start: pose (+ shape and silhouette for the last silhouette_steps)
+    global_steps: int = 25  # per start: orientation + translation on torso keypoints
+    probe_steps: int = 40  # per start: + pose
+    yaw_starts: tuple[float, ...] = (0.0, -0.6, 0.6)  # radians, relative to the facing estimate
+    silhouette_steps: int = 50
+    lr: float = 0.03
+    lr_decay: float = 0.1  # final lr = lr * lr_decay
+    keypoint_weight: float = 1.0
+    silhouette_weight: float = 1.0
+    pose_prior_weight: float = 3e-3
+    hinge_weight: float = 0.05
+    shape_prior_weight: float = 2e-3
+    upright_weight: float = 0.5  # keeps the body's up axis near the standing start's (pitch/roll), yaw is free
+    robust_sigma: float = 0.1  # in units of the person's 2D size
+    silhouette_anchors: int = 4000
+    silhouette_size: int = 128  # longer side of the silhouette crop render, pixels
+    min_confidence: float = 0.1
+    face_weight: float = 0.3  # face keypoints are close together: their noise would twist the head/torso
+
+
+@dataclass
+class FitResult:
+    params: BodyParams
+    projected: np.ndarray  # (17, 2) fitted COCO keypoints in pixels
+    losses: list[dict] = field(default_factory=list)
+    reprojection_px: float = float("nan")  # confidence-weighted mean keypoint error after the fit
+
+
+def project(points: torch.Tensor, camera: Camera) -> torch.Tensor:
+    """(P, 3) camera-frame points -> (P, 2) pixels."""
+    z = points[:, 2].clamp_min(1e-3)
+    return torch.stack([camera.fx * points[:, 0] / z + camera.cx, camera.fy * points[:, 1] / z + camera.cy], 1)
+
+
+def gmof(r2: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Geman-McClure robust penalty of squared residuals, scaled to [0, 1): ~ r2 / sigma^2 when small."""
+    return r2 / (sigma * sigma + r2)
+
+
+def standing_start(body: BodyModel, camera: Camera, kp: np.ndarray, min_conf: float = 0.1) -> BodyParams:
+    """Rest pose, average shape, upright, facing the camera (or away), placed to match the keypoints' scale."""
+    p = body.default_params()
+    rest = body.keypoints_coco17(body.forward(p)).detach().numpy()
+    vis = kp[:, 2] > min_conf
+    ix = {n: i for i, n in enumerate(COCO17)}
+    # facing: the person's left shoulder/hip appears on the image's right when facing the camera
+    votes = [kp[ix[f"left_{j}"], 0] - kp[ix[f"right_{j}"], 0] for j in ("shoulder", "hip")
+             if vis[ix[f"left_{j}"]] and vis[ix[f"right_{j}"]]]
+    away = bool(votes) and float(np.sum(votes)) < 0
+    yaw = math.pi if away else 0.0
+    pairs = [("left_shoulder", "right_shoulder"), ("left_hip", "right_hip"), ("left_shoulder", "left_hip"),
+             ("right_shoulder", "right_hip"), ("left_shoulder", "right_hip"), ("right_shoulder", "left_hip")]
+    limbs = [("left_hip", "left_knee"), ("right_hip", "right_knee"), ("left_knee", "left_ankle"),
+             ("right_knee", "right_ankle"), ("left_shoulder", "left_elbow"), ("right_shoulder", "right_elbow"),
+             ("nose", "left_hip"), ("nose", "right_hip")]
+    f = 0.5 * (camera.fx + camera.fy)
+    ratios = []
+    for group in (pairs, limbs):
+        for a, b in group:
+            if vis[ix[a]] and vis[ix[b]]:
+                l2 = float(np.linalg.norm(kp[ix[a], :2] - kp[ix[b], :2]))
+                l3 = float(np.linalg.norm(rest[ix[a]] - rest[ix[b]]))
+                if l2 > 2.0:
+                    ratios.append(f * l3 / l2)
+        if len(ratios) >= 2:
+            break
+    depth = float(np.median(ratios)) if ratios else 3.0
+    depth = float(np.clip(depth, 0.5, 50.0))
+    R = torch.tensor([[math.cos(yaw), 0.0, math.sin(yaw)], [0.0, 1.0, 0.0], [-math.sin(yaw), 0.0, math.cos(yaw)]])
+    rest_rot = rest @ R.numpy().T
+    c2 = kp[vis, :2].mean(0)
+    c3 = rest_rot[vis].mean(0)
+    x = (c2[0] - camera.cx) * depth / camera.fx - c3[0]
+    y = (c2[1] - camera.cy) * depth / camera.fy - c3[1]
+    p.global_orient = torch.tensor([0.0, yaw, 0.0])
+    p.transl = torch.tensor([x, y, depth], dtype=torch.float32)
+    return p
+
+
+class SilhouetteTerm:
+    """Soft IoU between the rendered alpha of a coarse set of body Gaussians and the mask, on a crop."""
+
+    def __init__(self, body: BodyModel, camera: Camera, mask: np.ndarray, n_anchors: int, size: int, seed: int = 0):
+        import cv2
+
+        ys, xs = np.nonzero(mask)
+        if len(xs) == 0:
+            raise ValueError("empty mask")
+        x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+        m = 0.15 * max(x1 - x0, y1 - y0)
+        x0, y0 = max(0, int(x0 - m)), max(0, int(y0 - m))
+        x1, y1 = min(mask.shape[1], int(x1 + m)), min(mask.shape[0], int(y1 + m))
+        s = size / max(x1 - x0, y1 - y0)
+        self.width, self.height = max(8, round((x1 - x0) * s)), max(8, round((y1 - y0) * s))
+        sx, sy = self.width / (x1 - x0), self.height / (y1 - y0)
+        self.K = torch.tensor([[camera.fx * sx, 0.0, (camera.cx - x0) * sx], [0.0, camera.fy * sy, (camera.cy - y0) * sy],
+                               [0.0, 0.0, 1.0]])
+        crop = mask[y0:y1, x0:x1].astype(np.float32)
+        self.target = torch.from_numpy(cv2.resize(crop, (self.width, self.height), interpolation=cv2.INTER_AREA))
+        # surface discs as sized by create(): no isotropic blur, which would fatten the silhouette
+        self.hg = HumanGaussians.create(body, n=n_anchors, seed=seed, opacity=0.99)
+
+    def alpha(self, params: BodyParams, out=None) -> torch.Tensor:
+        from stages.core.render import render
+
+        g = self.hg.posed(params, out)
+        return render(g, torch.eye(4), self.K, self.width, self.height).alpha
+
+    def loss(self, params: BodyParams, out=None) -> torch.Tensor:
+        a = self.alpha(params, out)
+        inter = (a * self.target).sum()
+        union = (a + self.target - a * self.target).sum().clamp_min(1e-6)
+        return 1.0 - inter / union
+
+
+def _hinge_axes(body: BodyModel) -> list[tuple[int, torch.Tensor, float]]:
+    j = body.forward(body.default_params()).joints.detach()
+    out = []
+    for joint, child, sign in HINGES:
+        d = j[body.joint_index(child)] - j[body.joint_index(joint)]
+        n = torch.linalg.cross(d, torch.tensor([0.0, 0.0, 1.0]))
+        out.append((body.joint_index(joint), n / n.norm().clamp_min(1e-9), sign))
+    return out
+
+
+def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.ndarray | None = None,
+             config: FitConfig | None = None, start: BodyParams | None = None, task=None, log=None) -> FitResult:
+    """Fit ``body`` to COCO-17 ``keypoints`` (17, 3) px + confidence and an optional bool mask (H, W)."""
+    cfg = config or FitConfig()
+    kp = np.asarray(keypoints, dtype=np.float32)
+    conf = torch.from_numpy(np.where(kp[:, 2] > cfg.min_confidence, kp[:, 2], 0.0).astype(np.float32))
+    conf[FACE] *= cfg.face_weight
+    target = torch.from_numpy(kp[:, :2])
+    vis = conf > 0
+    span = target[vis].max(0).values - target[vis].min(0).values
+    scale = float(span.norm().clamp_min(10.0))
+    p0 = start.clone() if start is not None else standing_start(body, camera, kp, cfg.min_confidence)
+
+    fit_rows = torch.tensor([body.joint_index(n) for n in FIT_JOINTS])
+    prior_w = torch.tensor([PRIOR_WEIGHT.get(n, 1.0) for n in FIT_JOINTS])
+    hinges = _hinge_axes(body)
+    row_of = {int(r): i for i, r in enumerate(fit_rows)}
+    bounded = body.shape_bounds is not None
+    if bounded:
+        lo, hi = body.shape_bounds
+        unit = ((p0.shape - lo) / (hi - lo)).clamp(1e-3, 1 - 1e-3)
+        shape_raw0 = torch.log(unit / (1 - unit))
+    else:
+        shape_raw0 = p0.shape.clone()
+
+    up0 = axis_angle_to_matrix(p0.global_orient)[:, 1]
+    sil = None
+    if mask is not None and cfg.silhouette_steps > 0 and cfg.silhouette_weight > 0 and mask.any():
+        sil = SilhouetteTerm(body, camera, mask, cfg.silhouette_anchors, cfg.silhouette_size)
+
+    def new_state(yaw_offset: float) -> dict[str, torch.Tensor]:
+        R = axis_angle_to_matrix(torch.tensor([0.0, yaw_offset, 0.0])) @ axis_angle_to_matrix(p0.global_orient)
+        return {"go": matrix_to_axis_angle(R).requires_grad_(True), "tr": p0.transl.clone().requires_grad_(True),
+                "pose": p0.pose[fit_rows].clone().requires_grad_(True), "shape": shape_raw0.clone().requires_grad_(True)}
+
+    def params_of(st, with_shape: bool = True) -> BodyParams:
+        pose = p0.pose.clone().index_put((fit_rows,), st["pose"])
+        raw = st["shape"] if with_shape else st["shape"].detach()  # a constant shape lets the body reuse its rest model
+        shape = lo + (hi - lo) * torch.sigmoid(raw) if bounded else raw
+        return BodyParams(body.name, pose=pose, shape=shape, global_orient=st["go"], transl=st["tr"], extra=dict(p0.extra))
+
+    def keypoint_loss(out, rows=None):
+        proj = project(body.keypoints_coco17(out), camera)
+        r2 = ((proj - target) ** 2).sum(1) / scale**2
+        w = conf if rows is None else conf * torch.zeros(17).index_fill_(0, torch.tensor(rows), 1.0)
+        return (w * gmof(r2, cfg.robust_sigma)).sum() / w.sum().clamp_min(1e-6)
+
+    def objective(st, with_pose: bool, with_shape: bool, with_sil: bool) -> tuple[torch.Tensor, dict]:
+        params = params_of(st, with_shape)
+        out = body.forward(params)
+        kl = keypoint_loss(out, None if with_pose or vis[TORSO].sum() < 3 else TORSO)
+        total = cfg.keypoint_weight * kl
+        rec = {"keypoints": float(kl.detach())}
+        if with_pose:
+            pose_sub = st["pose"]
+            pp = (prior_w[:, None] * pose_sub**2).sum()
+            hl = torch.zeros(())
+            for row, n, sign in hinges:
+                r = pose_sub[row_of[row]] if row in row_of else params.pose[row]
+                along = (r * n).sum()
+                hl = hl + ((r - along * n) ** 2).sum() + 10.0 * torch.relu(-sign * along) ** 2
+            sp = ((st["shape"] - shape_raw0) ** 2).sum()
+            up = ((axis_angle_to_matrix(st["go"])[:, 1] - up0) ** 2).sum()
+            total = (total + cfg.pose_prior_weight * pp + cfg.hinge_weight * hl + cfg.shape_prior_weight * sp
+                     + cfg.upright_weight * up)
+            rec.update(pose_prior=float(pp.detach()), hinge=float(hl.detach()), shape_prior=float(sp.detach()),
+                       upright=float(up.detach()))
+            if with_sil and sil is not None:
+                sl = sil.loss(params, out)
+                total = total + cfg.silhouette_weight * sl
+                rec["silhouette"] = float(sl.detach())
+        rec["total"] = float(total.detach())
+        return total, rec
+
+    losses: list[dict] = []
+
+    def run(st, n_steps: int, names: tuple[str, ...], with_pose: bool, with_sil: bool = False, phase: str = ""):
+        if n_steps <= 0:
+            return
+        opt = torch.optim.Adam([st[k] for k in names], lr=cfg.lr)
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, cfg.lr_decay ** (1.0 / max(1, n_steps)))
+        for _ in range(n_steps):
+            opt.zero_grad()
+            total, rec = objective(st, with_pose, "shape" in names, with_sil)
+            total.backward()
+            opt.step()
+            sched.step()
+            rec["phase"] = phase
+            losses.append(rec)
+            if task is not None:
+                task.advance(1, loss=rec["total"])
+
+    # multi-start over the yaw (monocular keypoints leave its sign ambiguous), keep the best
+    best, best_loss = None, float("inf")
+    for k, off in enumerate(cfg.yaw_starts):
+        st = new_state(off)
+        run(st, cfg.global_steps, ("go", "tr"), with_pose=False, phase=f"start{k}-global")
+        run(st, cfg.probe_steps, ("go", "tr", "pose"), with_pose=True, phase=f"start{k}-pose")
+        with torch.no_grad():  # the silhouette helps tell the yaw's sign apart
+            loss = float(objective(st, True, False, True)[0])
+        if loss < best_loss:
+            best, best_loss = st, loss
+    n_sil = min(cfg.silhouette_steps, cfg.steps) if sil is not None else 0
+    run(best, cfg.steps - n_sil, ("go", "tr", "pose"), with_pose=True, phase="pose")
+    run(best, n_sil, ("go", "tr", "pose", "shape"), with_pose=True, with_sil=True, phase="pose+shape+silhouette")
+
+    def params_now() -> BodyParams:
+        return params_of(best)
+
+    with torch.no_grad():
+        final = params_now().detach().clone()
+        out = body.forward(final)
+        proj = project(body.keypoints_coco17(out), camera)
+        err = ((proj - target).norm(dim=1) * conf).sum() / conf.sum()
+    if log is not None:
+        log.info("body fit: %d steps, mean keypoint error %.1f px", len(losses), float(err))
+    return FitResult(params=final, projected=proj.numpy(), losses=losses, reprojection_px=float(err))

@@ -1,0 +1,237 @@
+"""``tehor init-human WS``: body model fit + skinned human Gaussians coloured from the image (paper §3.2).
+
+Inputs: input.png, camera.json.  User files: ``--mask`` (human mask), ``--keypoints`` (COCO-17 or
+OpenPose JSON), or MediaPipe when installed; ``--smplx-params`` / ``--gaussians`` import the
+paper's models' outputs (Multi-HMR-style SMPL-X parameters, LHM-style canonical Gaussians) and
+skip the fit / the colouring.  Outputs: human/body.npz, human/gaussians.ply, human/binding.npz,
+human/keypoints.json, masks/human.png, human/preview.png.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stages.base import FILE, BackendUnavailable, Stage, StageContext, StageResult, UsageError
+
+OUTPUTS = ("human/body.npz", "human/gaussians.ply", "human/binding.npz", "human/keypoints.json", "masks/human.png",
+           "human/preview.png")
+
+
+@dataclass
+class HumanParams:
+    backend: str = "auto"  # auto | fit | import (auto: import when --smplx-params is given)
+    mask: Path | None = field(default=None, metadata=FILE)
+    keypoints: Path | None = field(default=None, metadata=FILE)
+    smplx_params: Path | None = field(default=None, metadata=FILE)
+    gaussians: Path | None = field(default=None, metadata=FILE)
+    smplx_dir: str | None = None  # folder with SMPLX_NEUTRAL.npz; selects the SMPL-X body model
+    body_model: str = "auto"  # auto | anny | smplx
+    n_gaussians: int = 40_000
+    steps: int = 150
+    silhouette_steps: int = 50
+    seed: int = 0
+
+
+def resolve_backend(p: HumanParams, ws: Path) -> str:
+    if p.backend not in ("auto", "fit", "import"):
+        raise UsageError(f"--backend {p.backend}: choose auto, fit or import")
+    if p.backend == "auto":
+        return "import" if p.smplx_params is not None else "fit"
+    if p.backend == "import" and p.smplx_params is None:
+        raise UsageError("--backend import needs --smplx-params FILE (SMPL-X parameters from Multi-HMR / Open3DHOI)")
+    return p.backend
+
+
+def _model_name(p: HumanParams) -> str:
+    if p.body_model not in ("auto", "anny", "smplx"):
+        raise UsageError(f"--body-model {p.body_model}: choose auto, anny or smplx")
+    if p.body_model == "auto":
+        return "smplx" if (p.smplx_dir or p.smplx_params) else "anny"
+    return p.body_model
+
+
+def _fit_size(a: np.ndarray, width: int, height: int, what: str) -> np.ndarray:
+    """Resize a user mask to the workspace image when only the scale differs (ingest may have downscaled)."""
+    import cv2
+
+    h, w = a.shape[:2]
+    if (w, h) == (width, height):
+        return a
+    if abs(w / h - width / height) > 0.01:
+        raise UsageError(f"{what} is {w}x{h} but input.png is {width}x{height} (another aspect ratio); "
+                         "give a mask of the input image")
+    return cv2.resize(a.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+
+
+def load_smplx_params(path: Path) -> dict:
+    """SMPL-X parameters from .npz / .json / .pkl (arrays may carry a leading batch dimension of 1)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"--smplx-params {path}: no such file")
+    try:
+        if path.suffix == ".json":
+            data = json.loads(path.read_text())
+        elif path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        elif path.suffix in (".pkl", ".pickle"):
+            import pickle
+
+            with open(path, "rb") as fh:
+                data = pickle.load(fh)  # the user's own file
+        else:
+            raise UsageError(f"--smplx-params {path}: use .npz, .json or .pkl")
+    except (OSError, ValueError, json.JSONDecodeError) as e:
+        raise UsageError(f"--smplx-params {path}: cannot read ({e})")
+    if isinstance(data, list) and data:
+        data = data[0]
+    if not isinstance(data, dict) or "body_pose" not in data:
+        raise UsageError(f"--smplx-params {path}: expected keys global_orient, body_pose, betas, transl (SMPL-X)")
+    out = {}
+    for k, v in data.items():
+        try:
+            a = np.asarray(v, dtype=np.float32)
+        except (TypeError, ValueError):
+            continue
+        if not np.isfinite(a).all():
+            raise UsageError(f"--smplx-params {path}: {k} contains NaN or infinite values")
+        out[k] = a.reshape(-1) if a.ndim > 1 and a.shape[0] == 1 else a
+    return out
+
+
+def run(ctx: StageContext, p: HumanParams) -> StageResult:
+    from stages.core.body import HumanGaussians, load_body_model
+    from stages.core.camera import Camera
+    from stages.human import mediapipe_backend
+    from stages.human.keypoints_io import keypoints_record, load_keypoints
+
+    t0 = time.perf_counter()
+    backend = resolve_backend(p, ctx.ws)
+    image = ctx.read_image("input.png")
+    H, W = image.shape[:2]
+    camera = Camera.load(ctx.input("camera.json"))
+    if (camera.width, camera.height) != (W, H):
+        camera = camera.scaled(W, H)
+    if p.n_gaussians < 100:
+        raise UsageError(f"--n-gaussians {p.n_gaussians}: use at least 100")
+    model = _model_name(p)
+    body = load_body_model(model, smplx_dir=p.smplx_dir)
+    torch.manual_seed(p.seed)
+    info: dict = {"body_model": model}
+
+    # ---- mask and keypoints ------------------------------------------------------------
+    mask, mask_source = None, None
+    if p.mask is not None:
+        if not Path(p.mask).is_file():
+            raise UsageError(f"--mask {p.mask}: no such file")
+        from stages.core.imageio import read_mask
+
+        mask = _fit_size(read_mask(p.mask), W, H, f"--mask {p.mask}")
+        if not mask.any():
+            raise UsageError(f"--mask {p.mask}: the mask is empty (no white pixels)")
+        mask_source = "file"
+    kp, kp_source = None, None
+    if p.keypoints is not None:
+        kp, kp_source = load_keypoints(p.keypoints, W, H), "file"
+    need_kp = backend == "fit" and kp is None
+    if (need_kp or mask is None) and mediapipe_backend.available():
+        mp_kp, mp_mask = mediapipe_backend.detect(image, want_mask=mask is None)
+        if kp is None:
+            kp, kp_source = mp_kp, "mediapipe"
+        if mask is None and mp_mask is not None and mp_mask.any():
+            mask, mask_source = mp_mask, "mediapipe"
+    if backend == "fit" and kp is None:
+        raise BackendUnavailable("init-human needs 2D keypoints: pass --keypoints FILE (COCO-17 or OpenPose BODY_25 "
+                                 "JSON) or install MediaPipe", hint=mediapipe_backend.HINT)
+    info.update(keypoints_source=kp_source, mask_source=mask_source or "fitted body")
+
+    # ---- body parameters --------------------------------------------------------------
+    if backend == "import":
+        if model != "smplx":
+            raise UsageError("--smplx-params needs the SMPL-X body model: pass --smplx-dir FOLDER")
+        params = body.params_from_smplx(load_smplx_params(p.smplx_params))
+        projected = None
+        info["fit"] = "imported SMPL-X parameters"
+    else:
+        from stages.human.fitting import FitConfig, fit_body
+
+        cfg = FitConfig(steps=p.steps, silhouette_steps=min(p.silhouette_steps, p.steps))
+        total = len(cfg.yaw_starts) * (cfg.global_steps + cfg.probe_steps) + cfg.steps
+        with ctx.task("fitting the body", total=total) as task:
+            fit = fit_body(body, camera, kp, mask, cfg, task=task, log=ctx.log)
+        params, projected = fit.params, fit.projected
+        info.update(reprojection_px=round(fit.reprojection_px, 2), fit_steps=len(fit.losses),
+                    final_losses={k: v for k, v in fit.losses[-1].items() if k != "phase"})
+    t_fit = time.perf_counter()
+
+    # ---- Gaussians ---------------------------------------------------------------------
+    if p.gaussians is not None:
+        from stages.core.ply import read_ply
+
+        canon = read_ply(p.gaussians)
+        if model == "smplx":  # LHM-style canonical Gaussians live in SMPL-X's own canonical frame
+            from stages.core.body.rotations import matrix_to_quat, quat_multiply
+
+            canon.means = body.native_to_canonical(canon.means, params.shape)
+            canon.quats = quat_multiply(matrix_to_quat(body._C)[None].expand(len(canon), 4), canon.quats)
+        hg = HumanGaussians.bind(body, canon, shape=params.shape)
+        info["gaussians"] = f"imported {len(hg)} from {Path(p.gaussians).name}"
+    else:
+        hg = HumanGaussians.create(body, n=p.n_gaussians, shape=params.shape, seed=p.seed)
+        from stages.human.colouring import colour_anchors
+
+        rgb, visible = colour_anchors(hg, params, image, mask, camera)
+        hg.rgb = rgb
+        info.update(gaussians=len(hg), visible_fraction=round(float(visible.mean()), 3))
+    t_gauss = time.perf_counter()
+
+    # ---- outputs -------------------------------------------------------------------------
+    from stages.human.preview import make_preview
+
+    preview, alpha = make_preview(image, hg, params, camera, kp, projected)
+    fitted_mask = alpha > 0.5
+    if mask is None:
+        mask = fitted_mask
+    else:
+        union = (mask | fitted_mask).sum()
+        info["mask_iou"] = round(float((mask & fitted_mask).sum() / max(union, 1)), 3)
+    params.save(ctx.output("human/body.npz"))
+    hg.save(ctx.output("human/gaussians.ply"), ctx.output("human/binding.npz"))
+    if kp is None:
+        kp_out, kp_source = np.concatenate([projected if projected is not None else _project_fitted(body, params, camera),
+                                            np.ones((17, 1), np.float32)], 1), "fitted"
+    else:
+        kp_out = kp
+    ctx.write_json("human/keypoints.json", keypoints_record(kp_out, kp_source, W, H, projected))
+    ctx.write_mask("masks/human.png", mask)
+    ctx.write_image("human/preview.png", preview)
+    info["seconds"] = {"fit": round(t_fit - t0, 1), "gaussians": round(t_gauss - t_fit, 1),
+                       "total": round(time.perf_counter() - t0, 1)}
+    ctx.log.info("init-human: %s", info)
+    return StageResult(backend=backend, info=info)
+
+
+def _project_fitted(body, params, camera) -> np.ndarray:
+    from stages.human.fitting import project
+
+    with torch.no_grad():
+        return project(body.keypoints_coco17(body.forward(params)), camera).numpy()
+
+
+STAGE = Stage(
+    name="init-human",
+    version="1",
+    inputs=("input.png", "camera.json"),
+    outputs=OUTPUTS,
+    params=HumanParams,
+    backends=("fit", "import"),
+    run=run,
+    resolve_backend=resolve_backend,
+    summary="fit the body model to keypoints + silhouette, make coloured skinned human Gaussians",
+)
