@@ -50,13 +50,46 @@ def tiny_blip2(path, decoder_only: bool = True):
     return path
 
 
+def tiny_instructblip(path):
+    """A tiny InstructBLIP with a T5 language model (the paper's InstructBLIP-FlanT5 layout), random weights."""
+    from transformers import (
+        BlipImageProcessor,
+        InstructBlipConfig,
+        InstructBlipForConditionalGeneration,
+        InstructBlipProcessor,
+        InstructBlipQFormerConfig,
+        InstructBlipVisionConfig,
+        T5Config,
+    )
+
+    from stages.core.guidance.tiny import tiny_clip_tokenizer
+
+    tok, qtok = tiny_clip_tokenizer(256), tiny_clip_tokenizer(256)
+    proc = InstructBlipProcessor(image_processor=BlipImageProcessor(size={"height": 32, "width": 32}), tokenizer=tok,
+                                 qformer_tokenizer=qtok, num_query_tokens=4)
+    cfg = InstructBlipConfig(
+        vision_config=InstructBlipVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                                               num_attention_heads=2, image_size=32, patch_size=8).to_dict(),
+        qformer_config=InstructBlipQFormerConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                                 intermediate_size=64, encoder_hidden_size=32,
+                                                 vocab_size=len(qtok)).to_dict(),
+        text_config=T5Config(vocab_size=len(tok), d_model=32, d_kv=8, d_ff=64, num_layers=1, num_heads=2,
+                             pad_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id,
+                             decoder_start_token_id=tok.pad_token_id).to_dict(),
+        num_query_tokens=4, image_token_index=tok.convert_tokens_to_ids("<image>"))
+    torch.manual_seed(0)
+    InstructBlipForConditionalGeneration(cfg).save_pretrained(path)
+    proc.save_pretrained(path)
+    return path
+
+
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     from stages.core.guidance.tiny import make_tiny_clip
 
     root = tmp_path_factory.mktemp("models")
     return {"clip": make_tiny_clip(root / "clip"), "opt": tiny_blip2(root / "opt"),
-            "t5": tiny_blip2(root / "t5", decoder_only=False)}
+            "t5": tiny_blip2(root / "t5", decoder_only=False), "iblip": tiny_instructblip(root / "iblip")}
 
 
 def test_clipscore_matches_direct_clip_features(models):
@@ -89,10 +122,15 @@ def test_clipscore_matches_direct_clip_features(models):
     assert r["clipscore_per_view"] == pytest.approx([2.5 * max(c, 0) for c in cos], abs=1e-5)
 
 
-@pytest.mark.parametrize("kind", ["opt", "t5"])
+@pytest.mark.parametrize("kind", ["opt", "t5", "iblip"])
 def test_vqascore_is_the_answer_likelihood(models, kind):
     from PIL import Image
-    from transformers import Blip2ForConditionalGeneration, Blip2Processor
+    from transformers import (
+        Blip2ForConditionalGeneration,
+        Blip2Processor,
+        InstructBlipForConditionalGeneration,
+        InstructBlipProcessor,
+    )
 
     from stages.evaluate.text_align import VQA_QUESTION, vqa_scores
 
@@ -100,12 +138,14 @@ def test_vqascore_is_the_answer_likelihood(models, kind):
     r = vqa_scores(str(models[kind]), [im], "a person holding a box")
     assert 0.0 < r["vqascore"] < 1.0
     # reference: the model's own loss with labels on the answer tokens only
-    model = Blip2ForConditionalGeneration.from_pretrained(str(models[kind])).eval()
-    proc = Blip2Processor.from_pretrained(str(models[kind]))
+    model_cls, proc_cls = ((InstructBlipForConditionalGeneration, InstructBlipProcessor) if kind == "iblip"
+                           else (Blip2ForConditionalGeneration, Blip2Processor))
+    model = model_cls.from_pretrained(str(models[kind])).eval()
+    proc = proc_cls.from_pretrained(str(models[kind]))
     pil = Image.fromarray((im * 255 + 0.5).astype(np.uint8))
     q = VQA_QUESTION.format(text="a person holding a box")
     with torch.no_grad():
-        if kind == "t5":
+        if kind in ("t5", "iblip"):
             inputs = proc(images=pil, text=q, return_tensors="pt")
             labels = proc.tokenizer("Yes", return_tensors="pt").input_ids
             loss = model(**inputs, labels=labels).loss
