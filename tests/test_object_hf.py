@@ -210,3 +210,26 @@ def test_depth_model_folder_without_weights(tmp_path):
     write_mask(tmp_path / "mask.png", sc.mask)
     r = _cli("init-object", ws, "--mask", tmp_path / "mask.png", "--depth-model", tmp_path / "empty")
     assert r.exit_code == 3 and "--depth-model" in r.output and "Traceback" not in r.output
+
+
+def test_depth_backend_aligned_to_the_human(tmp_path, tiny_models):
+    """Metric prediction scaled onto the human's depth: the object's visible surface lands at the human's depth scale."""
+    import torch
+
+    from stages.core.body import load_body_model
+
+    body = load_body_model("anny")
+    params = body.default_params()
+    params.transl = torch.tensor([0.0, 0.0, 3.0])
+    ws, sc = _workspace(tmp_path, {"object": "box", "holistic": "", "contact": []})
+    (ws / "human").mkdir()
+    params.save(ws / "human/body.npz")
+    write_mask(tmp_path / "mask.png", sc.mask)
+    r = _cli("init-object", ws, "--mask", tmp_path / "mask.png", "--mesh", tmp_path / "object.obj",
+             "--depth-model", tiny_models["depth"], "--gaussians", 300, "--refine-steps", 0, "--rotations", 64)
+    assert r.exit_code == 0, r.output
+    info = json.loads((ws / "manifest.json").read_text())["stages"]["init-object"]["info"]
+    assert info["depth_model"]["aligned"] and info["depth_source"] == "depth model"
+    # the tiny model predicts a near-constant depth, so after alignment everything sits near the human (z ~ 3 m)
+    t_z = json.loads((ws / "object/pose.json").read_text())["t"][2]
+    assert 2.0 < t_z < 4.5

@@ -171,3 +171,28 @@ def test_large_mesh_is_kept_for_export_and_decimated_for_search(tmp_path):
     assert r.exit_code == 0, r.output
     assert len(load_mesh(ws / "object/mesh.obj").faces) == 81920
     assert json.loads((ws / "object/pose.json").read_text())["mask_iou"] > 0.5
+
+
+def test_textured_glb_mesh_is_kept_textured_and_colours_the_gaussians(tmp_path):
+    from PIL import Image
+
+    from stages.core.ply import read_ply
+
+    ws, sc = _workspace(tmp_path)
+    box = trimesh.creation.box(extents=[0.4, 0.3, 0.2])
+    # a texture that is red on its left half and green on its right half (in uv)
+    tex = np.zeros((16, 16, 3), np.uint8)
+    tex[:, :8] = [230, 20, 20]
+    tex[:, 8:] = [20, 230, 20]
+    uv = np.stack([(box.vertices[:, 0] > 0) * 0.5 + 0.25, np.full(len(box.vertices), 0.5)], axis=1)
+    box.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(tex))
+    box.export(str(tmp_path / "tex.glb"))
+    write_mask(tmp_path / "mask.png", sc.mask)
+    r = _cli("init-object", ws, "--mask", tmp_path / "mask.png", "--mesh", tmp_path / "tex.glb", "--gaussians", 800,
+             "--refine-steps", 0, "--rotations", 64)
+    assert r.exit_code == 0, r.output
+    assert (ws / "object/mesh.glb").is_file() and not (ws / "object/mesh.obj").exists()
+    g = read_ply(ws / "object/gaussians.ply")
+    right = g.means[:, 0] > 0.05
+    left = g.means[:, 0] < -0.05
+    assert float(g.rgb[right, 1].mean()) > 0.7 and float(g.rgb[left, 0].mean()) > 0.7
