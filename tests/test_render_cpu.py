@@ -193,3 +193,15 @@ def test_viewmat_gradient_with_cpu_backend_matches_torch():
         (out.rgb * torch.linspace(0, 1, 30)[None, :, None]).sum().backward()
         res[be] = vm.grad
     assert res["torch"].abs().max() > 0 and rel_err(res["cpu"], res["torch"]) < 1e-4
+
+
+def test_cpu_with_sh_and_3d_filter_matches_torch():
+    from stages.core.camera import Camera
+    from stages.core.render import compute_filter_3d
+
+    g = random_scene(400, seed=10, dtype=torch.float32, log_scale=math.log(0.03), spread=1.0)
+    g.sh_rest = 0.2 * torch.randn(400, 8, 3, generator=torch.Generator().manual_seed(1))
+    f3d = compute_filter_3d(g.means, [Camera(60.0, 60.0, 20.0, 16.0, 40, 32)])
+    ref, fast = _render_both(g, 40, 32, filter_3d=f3d)
+    _assert_same(ref, fast)
+    assert ref[1]["sh_rest"].abs().max() > 0
