@@ -153,6 +153,14 @@ def test_stage_writes_eval_json_with_conventions(ws_with_gt):
     assert g["prediction"] == "gaussian centres" and g["contact_f1"] is None
     assert g["collision"] == pytest.approx(r["collision"])
     assert g["cd_human_cm"] < 3.0
+    # with the canonical object + optimized pose present, the dagger rows test against it (no conversion)
+    from stages.object.pose import save_object_pose
+
+    (ws / "object").mkdir()
+    trimesh.creation.box(extents=np.ones(3) / np.sqrt(3)).export(ws / "object/mesh.obj")
+    save_object_pose(ws / "optimize/object_pose.json", np.eye(3), [2.0, 0.0, 3.0], 0.2 * np.sqrt(3))  # far away
+    g2 = _run(ws, gt=str(gt), samples=2000, gaussians=True)
+    assert r["collision"] > 0 and g2["collision"] == 0.0
 
 
 def test_stage_gt_errors_are_one_line_usage_errors(ws_with_gt, tmp_path):

@@ -118,14 +118,13 @@ def _pred_pelvis(ctx: StageContext) -> tuple[np.ndarray | None, str]:
 
 
 def _posed_template(ctx: StageContext) -> Shape | None:
-    """The optimized object pose applied to the canonical object mesh (collision for Gaussian rows)."""
+    """The optimized object pose applied to the canonical object mesh (collision for Gaussian rows: no
+    mesh conversion); falls back to mesh/object_mesh.obj."""
     from stages.mesh.stage import object_mesh_input
 
     rel = object_mesh_input(ctx.ws)
-    if ctx.has("mesh/object_mesh.obj"):
-        return _load_mesh(ctx, "mesh/object_mesh.obj")
     if not (ctx.has(rel) and ctx.has("optimize/object_pose.json")):
-        return None
+        return _load_mesh(ctx, "mesh/object_mesh.obj") if ctx.has("mesh/object_mesh.obj") else None
     from stages.core.geometry import as_vf, load_mesh
     from stages.object.pose import PoseFileError, apply_pose, load_object_pose
 
@@ -169,7 +168,8 @@ def run(ctx: StageContext, p: EvalParams) -> StageResult:
                                    collision_object=coll)
         metrics["conventions"]["predicted_pelvis_from"] = pelvis_src
         if p.gaussians:
-            metrics["conventions"]["collision_object"] = "mesh/object_mesh.obj, else the posed object template"
+            metrics["conventions"]["collision_object"] = ("the canonical object mesh under optimize/object_pose.json "
+                                                          "(no mesh conversion), else mesh/object_mesh.obj")
         result |= metrics
         result["meta"] = gt.meta
         result["gt_files"] = gt.files
