@@ -238,6 +238,7 @@ def test_winding_torch_numpy_and_pcu_agree(seed):
     box = np.all((pts >= mesh.vertices.min(0)) & (pts <= mesh.vertices.max(0)), axis=1)
     np.testing.assert_allclose(w_fast[box], w_ref[box], atol=1e-10)
     np.testing.assert_array_equal(w_fast > 0.5, w_ref > 0.5)
+    np.testing.assert_allclose(winding_number_numpy(pts, mesh, prefilter=True), w_fast, atol=1e-10)
     # closed mesh: integer winding numbers away from the surface; pcu's fast (approximate)
     # winding number agrees on inside/outside (it returns w itself, despite its docstring)
     d = closest_on_mesh(pts, mesh).distance

@@ -9,7 +9,8 @@ outside, and varies smoothly across holes, so ``w > 0.5`` is a robust "inside".
   prefilter (the fast path): a point outside the mesh's bounding box is separated from every
   triangle by a plane, so the surface subtends at most a hemisphere and |w| <= 0.5 — it cannot
   be inside, and is reported as 0 without evaluating the sum.
-- :func:`winding_number_numpy` (numpy reference, no prefilter).
+- :func:`winding_number_numpy` (numpy twin, component-wise, optional prefilter; the no-grad CPU
+  path of :func:`inside_mask`).  Tests compare the two with and without the prefilter.
 """
 
 from __future__ import annotations
@@ -68,30 +69,43 @@ def winding_number(points: Any, mesh: Any, prefilter: bool = True) -> torch.Tens
     return out.index_put((idx,), w)
 
 
-def winding_number_numpy(points: np.ndarray, mesh: Any) -> np.ndarray:
-    """Numpy reference of :func:`winding_number` (no prefilter, chunked over triangles).  (P,3) -> (P,) float64."""
+def winding_number_numpy(points: np.ndarray, mesh: Any, prefilter: bool = False) -> np.ndarray:
+    """Numpy twin of :func:`winding_number` (component-wise arithmetic, ~2x faster than torch on
+    CPU; no gradients).  (P, 3) -> (P,) float64.  ``prefilter`` as in :func:`winding_number`."""
     v, f = as_vf(mesh)
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    total = np.zeros(len(p))
-    step = max(1, _PAIRS // max(1, len(p)))
-    for s in range(0, len(f), step):
-        tri = v[f[s : s + step]]  # (c, 3, 3)
-        a = tri[None, :, 0] - p[:, None]
-        b = tri[None, :, 1] - p[:, None]
-        c = tri[None, :, 2] - p[:, None]
-        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-        det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-        den = la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc + np.einsum("pfi,pfi->pf", b, c) * la
-        den = den + np.einsum("pfi,pfi->pf", c, a) * lb
-        total += (2.0 * np.arctan2(det, den)).sum(axis=1)
-    return total / (4.0 * math.pi)
+    out = np.zeros(len(p))
+    if len(f) == 0 or len(p) == 0:
+        return out
+    idx = np.arange(len(p))
+    if prefilter:
+        lo, hi = v[f].reshape(-1, 3).min(0), v[f].reshape(-1, 3).max(0)
+        idx = np.nonzero(np.all((p >= lo) & (p <= hi), axis=1))[0]
+    tri = v[f]
+    A, B, C = tri[:, 0], tri[:, 1], tri[:, 2]
+    step = max(1, _PAIRS // len(f))
+    for s in range(0, len(idx), step):
+        q = p[idx[s : s + step]]
+        ax, ay, az = (A[None, :, i] - q[:, None, i] for i in range(3))
+        bx, by, bz = (B[None, :, i] - q[:, None, i] for i in range(3))
+        cx, cy, cz = (C[None, :, i] - q[:, None, i] for i in range(3))
+        la = np.sqrt(ax * ax + ay * ay + az * az)
+        lb = np.sqrt(bx * bx + by * by + bz * bz)
+        lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+        det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+        den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (bx * cx + by * cy + bz * cz) * la
+               + (cx * ax + cy * ay + cz * az) * lb)
+        out[idx[s : s + step]] = np.arctan2(det, den).sum(axis=1) / (2.0 * math.pi)
+    return out
 
 
 def inside_mask(points: Any, mesh: Any, threshold: float = 0.5) -> np.ndarray:
-    """(P,) bool: winding number above ``threshold`` (default 0.5)."""
-    with torch.no_grad():
-        w = winding_number(points, mesh)
-    return (w > threshold).cpu().numpy()
+    """(P,) bool: winding number above ``threshold`` (default 0.5); CUDA tensors use the torch path."""
+    if isinstance(points, torch.Tensor) and points.device.type == "cuda":
+        with torch.no_grad():
+            return (winding_number(points, mesh) > threshold).cpu().numpy()
+    pts = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else points
+    return winding_number_numpy(pts, mesh, prefilter=True) > threshold
 
 
 def inside_fraction(points: Any, mesh: Any, threshold: float = 0.5) -> float:
