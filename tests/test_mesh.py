@@ -228,3 +228,19 @@ def test_to_mesh_cli(hoi_workspace, tmp_path):
     assert "up to date" in CliRunner().invoke(app, ["to-mesh", str(ws), "--preview-size", "64"]).output
     bad = CliRunner().invoke(app, ["to-mesh", str(ws), "--backend", "magic"])
     assert bad.exit_code == 2 and "backend" in bad.output
+
+
+def test_to_mesh_smplx_body_without_model_files_says_so(hoi_workspace, tmp_path):
+    import shutil
+
+    from stages.base import BackendUnavailable
+    from stages.core.body import BodyParams
+
+    ws0, *_ = hoi_workspace
+    ws = tmp_path / "smplx_ws"
+    shutil.copytree(ws0, ws)
+    BodyParams(model="smplx", pose=torch.zeros(55, 3), shape=torch.zeros(10), global_orient=torch.zeros(3),
+               transl=torch.zeros(3)).save(ws / "optimize/body.npz")
+    with pytest.raises(BackendUnavailable, match="SMPL-X") as e:
+        _run(ws, tmp_path)
+    assert "--smplx-dir" in e.value.hint
