@@ -35,6 +35,9 @@ class HumanParams:
     n_gaussians: int = 40_000
     steps: int = 150
     silhouette_steps: int = 50
+    starts: int = 3  # yaw multi-start (0, -0.6, +0.6 rad around the facing estimate)
+    global_steps: int = 25  # per start
+    probe_steps: int = 40  # per start
     seed: int = 0
 
 
@@ -161,7 +164,11 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
     else:
         from stages.human.fitting import FitConfig, fit_body
 
-        cfg = FitConfig(steps=p.steps, silhouette_steps=min(p.silhouette_steps, p.steps))
+        if p.starts < 1 or p.steps < 0 or p.silhouette_steps < 0:
+            raise UsageError("--starts must be >= 1 and --steps / --silhouette-steps >= 0")
+        yaws = FitConfig().yaw_starts
+        cfg = FitConfig(steps=p.steps, silhouette_steps=min(p.silhouette_steps, p.steps), global_steps=p.global_steps,
+                        probe_steps=p.probe_steps, yaw_starts=tuple(yaws[i % len(yaws)] for i in range(p.starts)))
         total = len(cfg.yaw_starts) * (cfg.global_steps + cfg.probe_steps) + cfg.steps
         with ctx.task("fitting the body", total=total) as task:
             fit = fit_body(body, camera, kp, mask, cfg, task=task, log=ctx.log)

@@ -30,6 +30,8 @@ def register(app: typer.Typer) -> None:
         steps: int = typer.Option(150, "--steps", help="fitting steps after the multi-start"),
         silhouette_steps: int = typer.Option(50, "--silhouette-steps", help="last steps that also fit the silhouette "
                                                                             "and the shape (0: keypoints only)"),
+        starts: int = typer.Option(3, "--starts", help="yaw multi-start count (monocular keypoints leave the turn's "
+                                                       "sign ambiguous; the best start is kept)"),
         backend: str = typer.Option("auto", "--backend", help="auto|fit|import (auto: import with --smplx-params)"),
         seed: int = typer.Option(0, "--seed", help="random seed (anchor sampling)"),
         force: bool = Force, dry_run: bool = DryRun, device: str = Device,
@@ -42,5 +44,5 @@ def register(app: typer.Typer) -> None:
         params = HumanParams(backend=backend, mask=as_path(mask), keypoints=as_path(keypoints),
                              smplx_params=as_path(smplx_params), gaussians=as_path(gaussians),
                              smplx_dir=None if d is None else str(d), body_model=body_model, n_gaussians=n_gaussians,
-                             steps=steps, silhouette_steps=silhouette_steps, seed=seed)
+                             steps=steps, silhouette_steps=silhouette_steps, starts=starts, seed=seed)
         run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))

@@ -52,10 +52,10 @@ def smooth_vertex_weights(dense: torch.Tensor, faces: torch.Tensor, fixed: torch
     edges = torch.unique(torch.cat([edges, loops]), dim=0)
     vals = torch.ones(edges.shape[0])
     deg = torch.zeros(V).index_add_(0, edges[:, 0], vals)
-    A = torch.sparse_coo_tensor(edges.T, vals / deg[edges[:, 0]], (V, V), check_invariants=False).coalesce().to_sparse_csr()
+    A = torch.sparse_coo_tensor(edges.T, vals / deg[edges[:, 0]], (V, V), check_invariants=False).coalesce()
     w = dense.clone()
     for _ in range(iterations):
-        w = torch.where(fixed[:, None], dense, A @ w)
+        w = torch.where(fixed[:, None], dense, torch.sparse.mm(A, w))
     return w / w.sum(1, keepdim=True).clamp_min(1e-12)
 
 

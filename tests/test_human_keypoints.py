@@ -1,0 +1,102 @@
+"""Keypoint files: COCO-17 / OpenPose BODY_25 / COCO-18 / tehor layouts, and clear errors for bad files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stages.base import UsageError
+from stages.human.keypoints_io import FROM_BODY25, keypoints_record, load_keypoints
+
+
+def _coco(n=17, v=2.0):
+    k = np.zeros((n, 3))
+    k[:, 0] = np.linspace(50, 150, n)
+    k[:, 1] = np.linspace(20, 300, n)
+    k[:, 2] = v
+    return k
+
+
+def _write(tmp_path, data, name="kp.json"):
+    p = tmp_path / name
+    p.write_text(json.dumps(data))
+    return p
+
+
+def test_coco_flat_flags_and_annotation_file(tmp_path):
+    k = _coco()
+    k[3, 2] = 0
+    k[4, 2] = 1
+    out = load_keypoints(_write(tmp_path, {"keypoints": k.reshape(-1).tolist()}), 200, 320)
+    assert out.shape == (17, 3) and out.dtype == np.float32
+    assert out[3, 2] == 0 and out[4, 2] == 0.5 and out[0, 2] == 1.0
+    assert np.allclose(out[:, :2], k[:, :2])
+    ann = {"annotations": [{"keypoints": _coco(v=0).reshape(-1).tolist()}, {"keypoints": k.reshape(-1).tolist()}]}
+    assert np.allclose(load_keypoints(_write(tmp_path, ann), 200, 320), out)  # the person with visible keypoints
+    rows = load_keypoints(_write(tmp_path, k[:, :2].tolist()), 200, 320)
+    assert np.allclose(rows[:, 2], 1.0)
+
+
+def test_openpose_body25_and_coco18_map_to_coco17(tmp_path):
+    b25 = np.zeros((25, 3))
+    b25[:, 0] = np.arange(25) * 5 + 10
+    b25[:, 1] = 100
+    b25[:, 2] = 0.9
+    out = load_keypoints(_write(tmp_path, {"people": [{"pose_keypoints_2d": b25.reshape(-1).tolist()}]}), 200, 200)
+    assert np.allclose(out[:, 0], b25[FROM_BODY25, 0])
+    assert out[5, 0] == b25[5, 0]  # left shoulder = BODY_25 LShoulder (5)
+    assert out[6, 0] == b25[2, 0]  # right shoulder = BODY_25 RShoulder (2)
+    c18 = np.ones((18, 3)) * [30, 40, 0.8]
+    out18 = load_keypoints(_write(tmp_path, {"people": [{"pose_keypoints_2d": c18.reshape(-1).tolist()}]}), 200, 200)
+    assert out18.shape == (17, 3)
+
+
+def test_own_record_round_trips_and_normalized_coordinates(tmp_path):
+    k = _coco(v=0.7).astype(np.float32)
+    rec = keypoints_record(k, "file", 200, 320, fitted=k[:, :2])
+    back = load_keypoints(_write(tmp_path, rec), 200, 320)
+    assert np.allclose(back, k, atol=1e-3)
+    norm = k.copy()
+    norm[:, 0] /= 200
+    norm[:, 1] /= 320
+    scaled = load_keypoints(_write(tmp_path, {"keypoints": norm.reshape(-1).tolist()}), 200, 320)
+    assert np.allclose(scaled[:, :2], k[:, :2], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        ({"keypoints": [1, 2, 3] * 10}, "30 numbers"),
+        ({"people": [{"pose_keypoints_2d": [1.0] * 60}]}, "60 numbers"),
+        ({"keypoints": (_coco() * [1, 1, 0]).reshape(-1).tolist()}, "invisible"),
+        ({"people": []}, "no person"),
+        ({"foo": 1}, "no 'keypoints'"),
+        ({"keypoints": [["a", "b", "c"]] * 17}, "not numbers"),
+    ],
+)
+def test_bad_files_give_one_line_usage_errors(tmp_path, data, match):
+    with pytest.raises(UsageError, match=match):
+        load_keypoints(_write(tmp_path, data), 200, 320)
+
+
+def test_nan_few_visible_far_outside_and_not_json(tmp_path):
+    k = _coco()
+    k[2, 0] = float("nan")
+    p = tmp_path / "nan.json"
+    p.write_text(json.dumps({"keypoints": k.reshape(-1).tolist()}).replace("NaN", "NaN"))
+    with pytest.raises(UsageError, match="NaN"):
+        load_keypoints(p, 200, 320)
+    few = _coco()
+    few[4:, 2] = 0
+    with pytest.raises(UsageError, match="only 4 visible"):
+        load_keypoints(_write(tmp_path, {"keypoints": few.reshape(-1).tolist()}), 200, 320)
+    far = _coco() * [10, 10, 1]
+    with pytest.raises(UsageError, match="outside"):
+        load_keypoints(_write(tmp_path, {"keypoints": far.reshape(-1).tolist()}), 200, 320)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(UsageError, match="not valid JSON"):
+        load_keypoints(tmp_path / "bad.json", 200, 320)
+    with pytest.raises(UsageError, match="no such file"):
+        load_keypoints(tmp_path / "missing.json", 200, 320)

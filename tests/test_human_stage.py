@@ -1,0 +1,133 @@
+"""The init-human stage end to end on a small synthetic person (tiny settings), its outputs and
+error paths, and the CLI command's exit codes."""
+
+from __future__ import annotations
+
+import json
+
+import fixtures_human
+import numpy as np
+import pytest
+import torch
+
+from stages.base import BackendUnavailable, UsageError
+from stages.core.imageio import write_mask, write_rgb
+
+anny_body = pytest.fixture(scope="session")(fixtures_human.anny)
+
+TINY = dict(n_gaussians=3000, steps=10, silhouette_steps=3, starts=1, global_steps=5, probe_steps=5)
+
+
+@pytest.fixture(scope="module")
+def person(anny_body):
+    return fixtures_human.synthetic_person(anny_body, width=150, height=200, n=8000)
+
+
+def _workspace(tmp_path, person, with_files=True):
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    write_rgb(ws / "input.png", person["image"])
+    (ws / "camera.json").write_text(json.dumps({**person["camera"].to_dict(), "source": "test"}))
+    files = {}
+    if with_files:
+        files["keypoints"] = tmp_path / "kp.json"
+        files["keypoints"].write_text(json.dumps({"keypoints": person["keypoints"].reshape(-1).tolist()}))
+        files["mask"] = write_mask(tmp_path / "mask.png", person["mask"])
+    return ws, files
+
+
+def test_stage_writes_every_output(tmp_path, person, anny_body):
+    from stages.core.body import BodyParams, HumanGaussians
+    from stages.core.imageio import read_mask, read_rgb
+    from stages.human.stage import OUTPUTS, STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    ws, files = _workspace(tmp_path, person)
+    run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], mask=files["mask"], **TINY))
+    for rel in OUTPUTS:
+        assert (ws / rel).is_file(), rel
+    params = BodyParams.load(ws / "human/body.npz")
+    anny_body.check_params(params)
+    assert 2.0 < float(params.transl[2]) < 5.0  # in front of the camera, roughly where the person is
+    hg = HumanGaussians.load(ws / "human/gaussians.ply", ws / "human/binding.npz", anny_body)
+    assert len(hg) == 3000
+    g = hg.posed(params)
+    assert (g.means[:, 2] > 1.0).all()
+    # colours come from the image: not the grey default, and the blue shirt shows on the chest
+    chest = hg.part_mask("chest")
+    assert hg.rgb[chest].mean(0)[2] > hg.rgb[chest].mean(0)[0] + 0.15
+    assert np.array_equal(read_mask(ws / "masks/human.png"), person["mask"])
+    rec = json.loads((ws / "human/keypoints.json").read_text())
+    assert rec["source"] == "file" and len(rec["keypoints"]) == 17 and len(rec["fitted"]) == 17
+    prev = read_rgb(ws / "human/preview.png")
+    assert prev.shape == (200, 300, 3)
+    manifest = json.loads((ws / "manifest.json").read_text())
+    assert "init-human" in json.dumps(manifest)
+
+
+def test_keypoints_only_uses_fitted_silhouette_as_mask(tmp_path, person):
+    from stages.core.imageio import read_mask
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    ws, files = _workspace(tmp_path, person)
+    run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], **TINY))
+    m = read_mask(ws / "masks/human.png")
+    iou = (m & person["mask"]).sum() / (m | person["mask"]).sum()
+    assert iou > 0.5
+
+
+def test_missing_keypoints_and_models_are_clear_errors(tmp_path, person):
+    from stages.human import mediapipe_backend
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    ws, files = _workspace(tmp_path, person)
+    if not mediapipe_backend.available():
+        with pytest.raises(BackendUnavailable, match="--keypoints") as e:
+            run_stage(STAGE, ws, HumanParams(mask=files["mask"], **TINY))
+        assert e.value.exit_code == 3 and "mediapipe" in (e.value.hint or "").lower()
+    params = tmp_path / "smplx.npz"
+    np.savez(params, body_pose=np.zeros(63), global_orient=np.zeros(3), betas=np.zeros(10), transl=np.zeros(3))
+    with pytest.raises(BackendUnavailable, match="smplx-dir"):
+        run_stage(STAGE, ws, HumanParams(smplx_params=params, **TINY))
+    with pytest.raises(UsageError, match="backend"):
+        run_stage(STAGE, ws, HumanParams(backend="magic", keypoints=files["keypoints"]))
+    bad = tmp_path / "mask_bad.png"
+    write_mask(bad, np.zeros((50, 50), bool))
+    with pytest.raises(UsageError, match="aspect ratio"):
+        run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], mask=bad, **TINY))
+    empty = tmp_path / "empty.png"
+    write_mask(empty, np.zeros((200, 150), bool))
+    with pytest.raises(UsageError, match="empty"):
+        run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], mask=empty, **TINY))
+
+
+def test_cli_exit_codes(tmp_path, person):
+    from typer.testing import CliRunner
+
+    from tehor_cli.app import app
+
+    ws, files = _workspace(tmp_path, person)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"keypoints": [1, 2, 3]}))
+    r = CliRunner().invoke(app, ["init-human", str(ws), "--keypoints", str(bad)])
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["init-human", str(ws), "--keypoints", str(files["keypoints"]),
+                                 "--smplx-dir", str(tmp_path / "none")])
+    assert r.exit_code == 3, r.output
+
+
+def test_colouring_prefers_visible_pixels(anny_body, person):
+    from stages.core.body import HumanGaussians
+    from stages.human.colouring import colour_anchors
+
+    hg = HumanGaussians.create(anny_body, n=3000, seed=1)
+    img = np.zeros((200, 150, 3), np.float32)
+    img[..., 0] = 1.0  # a red image
+    cam = person["camera"]
+    rgb, visible = colour_anchors(hg, person["params"], img, None, cam)
+    assert 0.2 < visible.mean() < 0.7  # the front half, roughly
+    assert torch.allclose(rgb[:, 0], torch.ones(len(hg)), atol=1e-4)  # hidden ones filled from visible ones
+    assert rgb[:, 1:].abs().max() < 1e-4
