@@ -17,6 +17,7 @@ import numpy as np
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")
 MAX_FACES = 10_000_000  # beyond this a mesh is refused (decimate it with another tool first)
+MAX_FILE_GB = 2.0  # checked before parsing, so a 50M-face file fails fast instead of filling memory
 DEFAULT_COLOR = (0.6, 0.6, 0.6)
 
 
@@ -48,6 +49,9 @@ def load_mesh(path: Path, max_faces: int = MAX_FACES):
     path = Path(path)
     if not path.is_file():
         raise MeshInvalid(f"{path}: mesh file not found")
+    size_gb = path.stat().st_size / 1e9
+    if size_gb > MAX_FILE_GB:
+        raise MeshInvalid(f"{path}: mesh file is {size_gb:.1f} GB (limit {MAX_FILE_GB:.0f} GB); decimate it first (e.g. Blender, meshlab)")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise MeshInvalid(f"{path}: unsupported mesh format {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
     try:
