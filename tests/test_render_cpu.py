@@ -205,3 +205,22 @@ def test_cpu_with_sh_and_3d_filter_matches_torch():
     ref, fast = _render_both(g, 40, 32, filter_3d=f3d)
     _assert_same(ref, fast)
     assert ref[1]["sh_rest"].abs().max() > 0
+
+
+def test_binning_fills_every_counted_slot_even_for_footprints_between_pixel_centres():
+    from stages.core.render.raster_cpu import _ptr, load_extension
+
+    lib = load_extension()
+    # splat 0: footprint (9.9, 10.1) holds no pixel centre (9.5 and 10.5); splat 1: a normal one; 2: culled
+    means2d = torch.tensor([[10.0, 10.0], [20.0, 5.0], [3.0, 3.0]])
+    extents = torch.tensor([[0.1, 0.1], [2.0, 2.0], [1.0, 1.0]])
+    visible = torch.tensor([1, 1, 0], dtype=torch.uint8)
+    depths = torch.tensor([1.0, 2.0, 3.0])
+    W, H = 40, 24
+    offsets = torch.empty(((W + 15) // 16) * ((H + 15) // 16) + 1, dtype=torch.int64)
+    rects = torch.empty(3, 4, dtype=torch.int32)
+    total = lib.tehor_bin_count(3, _ptr(means2d), _ptr(extents), _ptr(visible), W, H, _ptr(rects), _ptr(offsets))
+    lists = torch.full((max(total, 1),), -7, dtype=torch.int32)
+    lib.tehor_bin_fill(3, _ptr(rects), _ptr(depths), W, H, _ptr(offsets), _ptr(lists))
+    assert total == 1 and lists.tolist() == [1]
+    assert rects[0].tolist() == [0, 0, -1, -1] and rects[1].tolist() == [18, 3, 21, 6]

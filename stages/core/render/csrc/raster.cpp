@@ -98,6 +98,10 @@ int64_t tehor_bin_count(int M, const float* means2d, const float* extents, const
       r[a] = (int32_t)std::min(std::max(std::ceil(c - e - 0.5f), 0.0f), lim[a]);
       r[a + 2] = (int32_t)std::min(std::max(std::floor(c + e - 0.5f), 0.0f), lim[a]);
     }
+    if (r[2] < r[0] || r[3] < r[1]) {  // the footprint holds no pixel centre: nothing to bin
+      r[0] = r[1] = 0, r[2] = r[3] = -1;
+      continue;
+    }
     for (int ty = r[1] / TILE; ty <= r[3] / TILE; ++ty)
       for (int tx = r[0] / TILE; tx <= r[2] / TILE; ++tx) offsets[ty * tiles_x + tx + 1] += 1;
   }
