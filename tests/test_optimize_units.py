@@ -119,7 +119,7 @@ def _loop(ws, **cfg):
     ctx = StageContext(ws=ws, out=ws / "unused", stage="optimize")
     loaded = load_inputs(ctx, OptimizeParams(), 48)
     extra = cfg.pop("extra_terms", None)
-    config = OptimConfig(**{"steps": 6, "sdf_every": 2, "novel_size": 32, **cfg})
+    config = OptimConfig(**{"steps": 5, "sdf_every": 2, "novel_size": 32, **cfg})
     return Optimization(loaded.scene, loaded.targets, config, extra_terms=extra)
 
 
@@ -138,16 +138,16 @@ def test_seeded_runs_are_bit_identical_and_resume_continues_exactly(tiny_ws):
     ws, _ = tiny_ws
     a = _loop(ws, seed=3)
     saved = {}
-    a.run(on_checkpoint=lambda ck: saved.setdefault(ck["step"], ck), checkpoint_every=3)
+    a.run(on_checkpoint=lambda ck: saved.setdefault(ck["step"], ck), checkpoint_every=2)
     b = _loop(ws, seed=3)
     b.run()
     for k, v in a.scene.state().items():
         assert torch.equal(v, b.scene.state()[k]), k
     assert [r["total"] for r in a.history] == [r["total"] for r in b.history]
-    # resume from the step-3 checkpoint reaches the same final state
+    # resume from the step-2 checkpoint reaches the same final state
     c = _loop(ws, seed=3)
-    c.load_checkpoint(saved[3])
-    assert c.step_index == 3
+    c.load_checkpoint(saved[2])
+    assert c.step_index == 2
     c.run()
     for k, v in a.scene.state().items():
         assert torch.equal(v, c.scene.state()[k]), k
@@ -157,11 +157,11 @@ def test_seeded_runs_are_bit_identical_and_resume_continues_exactly(tiny_ws):
 def test_nan_rolls_back_and_halves_learning_rates(tiny_ws):
     ws, _ = tiny_ws
 
-    def poison(loop, fwd, step):  # NaN loss at step 2, NaN gradient at step 4
+    def poison(loop, fwd, step):  # NaN loss at step 1, NaN gradient at step 3
         x = fwd.object.means.sum()
-        if step == 2:
+        if step == 1:
             return x * float("nan")
-        if step == 4:
+        if step == 3:
             return (x - x.detach()).abs().sqrt()  # value 0, gradient NaN
         return x * 0.0
 
@@ -169,16 +169,19 @@ def test_nan_rolls_back_and_halves_learning_rates(tiny_ws):
     before = {}
     rows = []
     while loop.step_index < loop.config.steps:
-        if loop.step_index in (2, 4):
+        if loop.step_index in (1, 3):
             before[loop.step_index] = loop.scene.state()
         rows.append(loop.step())
+        if loop.step_index - 1 in before:  # the failed step changed nothing
+            for k, v in loop.scene.state().items():
+                assert torch.equal(v, before[loop.step_index - 1][k]), k
     events = [e for e in loop.events if e["event"] == "rollback"]
-    assert [e["step"] for e in events] == [2, 4]
+    assert [e["step"] for e in events] == [1, 3]
     assert "loss" in events[0]["reason"] and "gradient" in events[1]["reason"]
     assert loop.lr_scale == 0.25
-    for step in (2, 4):  # the failed step changed nothing
+    for step in (1, 3):
         assert rows[step]["rollback"] == 1.0
-    assert rows[5]["lr_object_pose"] == pytest.approx(loop.config.lr_object_pose * 0.25 * loop.config.lr_decay, rel=1e-6)
+    assert rows[4]["lr_object_pose"] == pytest.approx(loop.config.lr_object_pose * 0.25 * loop.config.lr_decay, rel=1e-6)
     for v in loop.scene.state().values():
         assert torch.isfinite(v).all()
 

@@ -114,6 +114,11 @@ class Optimization:
     def __init__(self, scene: Scene, targets: Targets, config: OptimConfig, guidance: Guidance | None = None,
                  extra_terms: dict[str, ExtraTerm] | None = None, log=None):
         self.scene, self.targets, self.config = scene, targets, config
+        n = int(config.novel_size)
+        if tuple(targets.novel_background.shape[:2]) != (n, n):  # the backdrop of novel views, (S, S, 3)
+            bg = targets.novel_background.permute(2, 0, 1)[None]
+            targets.novel_background = torch.nn.functional.interpolate(bg, size=(n, n), mode="bilinear",
+                                                                       align_corners=False)[0].permute(1, 2, 0)
         self.guidance = guidance or NoGuidance()
         self.extra_terms = dict(extra_terms or {})
         self.log = log
