@@ -49,7 +49,7 @@ def test_demo_end_to_end_small(tmp_path):
         pytest.skip(f"stages not in this checkout yet: {', '.join(missing)}")
     from tehor_cli.commands.demo import demo_scene
 
-    run = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, steps=5)
+    run = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, quick=True)
     assert set(run.seconds) >= {"caption", "init-human", "init-object", "inpaint-bg", "optimize", "to-mesh", "evaluate"}
     for col in (run.before, run.after):
         assert col is not None

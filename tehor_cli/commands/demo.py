@@ -63,9 +63,22 @@ def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
     return gt_files(gt_dir)
 
 
+# A cheaper setting of every stage for smoke runs (the end-to-end test, `tehor demo --quick`).
+QUICK = {
+    "init-human": {"starts": 1, "global_steps": 10, "probe_steps": 5, "steps": 20, "silhouette_steps": 5,
+                   "n_gaussians": 6000},
+    "init-object": {"rotations": 128, "refine_steps": 3, "n_gaussians": 4000},
+    "optimize": {"steps": 3, "turntable_frames": 4, "renderer": "torch", "resolution": 128},
+}
+
+
 def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | None = None, force: bool = False,
-                          stages: tuple[str, ...] = DEMO_STAGES) -> PipelineRun:
-    """Run the pipeline on a written scene (``stages.synth.write_scene``) in workspace ``ws``."""
+                          stages: tuple[str, ...] = DEMO_STAGES,
+                          extra: dict[str, dict[str, Any]] | None = None) -> PipelineRun:
+    """Run the pipeline on a written scene (``stages.synth.write_scene``) in workspace ``ws``.
+
+    ``extra``: per-stage param overrides applied last (e.g. :data:`QUICK`).
+    """
     from stages.synth.metrics import score_final_state, score_initial_state
     from tehor_cli.pipeline import get_stage, with_overrides
     from tehor_cli.runner import run_stage
@@ -85,6 +98,7 @@ def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | No
         except ImportError as e:
             raise UsageError(f"demo: stage {name} is not available in this installation ({e})") from e
         params = with_overrides(stage.params(), **stage_overrides(name, scene_dir, caption, optimize_steps))
+        params = with_overrides(params, **(extra or {}).get(name, {}))
         info(f"[bold][{i + 1}/{len(stages)}][/] {name}")
         t = time.perf_counter()
         run_stage(stage, ws, params, force=force)
@@ -131,6 +145,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="scene seed"),
         size: int = typer.Option(512, "--size", help="image size (pixels, square)"),
         steps: int = typer.Option(None, "--steps", help="optimize steps (default: the stage's default)"),
+        quick: bool = typer.Option(False, "--quick", help="cheap settings of every stage (a smoke run, not a result)"),
         list_scenarios: bool = typer.Option(False, "--list", help="list the scenarios and exit"),
         force: bool = typer.Option(False, "--force", help="regenerate the scene and rerun every stage"),
     ) -> None:
@@ -147,13 +162,13 @@ def register(app: typer.Typer) -> None:
             raise UsageError(f"--size {size}: must be between 64 and 2048 pixels")
         if steps is not None and steps < 1:
             raise UsageError(f"--steps {steps}: must be at least 1")
-        run = demo_scene(scenario, Path(out_dir), seed=seed, size=size, steps=steps, force=force)
+        run = demo_scene(scenario, Path(out_dir), seed=seed, size=size, steps=steps, force=force, quick=quick)
         print_table(run, f"tehor demo — {scenario} (seed {seed}, {size}²)")
         info(f"workspace: {run.ws}   ground truth: {run.scene_dir / 'gt'}")
 
 
 def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, steps: int | None = None,
-               force: bool = False) -> PipelineRun:
+               force: bool = False, quick: bool = False) -> PipelineRun:
     """Generate (or reuse) the scene in ``out_dir/scene`` and run the pipeline in ``out_dir/ws``."""
     from stages.synth.scene import generate_scene, write_scene
 
@@ -166,4 +181,9 @@ def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, 
         t = time.perf_counter()
         write_scene(generate_scene(scenario, seed=seed, size=size), scene_dir)
         info(f"  scene written to {scene_dir} in {time.perf_counter() - t:.1f} s")
-    return run_pipeline_on_scene(scene_dir, Path(out_dir) / "ws", optimize_steps=steps, force=force)
+    extra = None
+    if quick:
+        extra = {k: dict(v) for k, v in QUICK.items()}
+        if steps:
+            extra["optimize"]["steps"] = steps
+    return run_pipeline_on_scene(scene_dir, Path(out_dir) / "ws", optimize_steps=steps, force=force, extra=extra)
