@@ -36,9 +36,13 @@ class ClipGuidance:
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu") -> "ClipGuidance":
         try:
+            import transformers
             from transformers import AutoTokenizer, CLIPModel
         except ImportError:
             raise BackendUnavailable("--guidance clip needs transformers", hint="pip install transformers") from None
+        from stages.core.guidance.sds import quiet_hf_logging
+
+        quiet_hf_logging(transformers)
         path = Path(path)
         if not path.is_dir():
             raise UsageError(f"--clip-model {path}: not a folder (pass a local CLIP model folder)")

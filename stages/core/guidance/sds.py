@@ -98,11 +98,24 @@ def sds_loss(latents: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
 
 def _require_diffusers():
     try:
-        import diffusers  # noqa: F401
-        import transformers  # noqa: F401
+        import diffusers
+        import transformers
     except ImportError as e:
         raise BackendUnavailable(f"--guidance sds needs diffusers and transformers ({e.name} is not installed)",
                                  hint=INSTALL_HINT) from None
+    quiet_hf_logging(diffusers, transformers)
+
+
+def quiet_hf_logging(*libs) -> None:
+    """No weight-loading progress bars / info chatter from diffusers / transformers (errors still raise)."""
+    for lib in libs:
+        utils = getattr(lib, "utils", None)
+        logging_mod = getattr(utils, "logging", None)
+        if logging_mod is None:
+            continue
+        for fn in ("disable_progress_bar", "set_verbosity_error"):
+            if hasattr(logging_mod, fn):
+                getattr(logging_mod, fn)()
 
 
 class StableDiffusionSDS:
