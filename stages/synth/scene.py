@@ -136,7 +136,7 @@ def _frame_camera(points_body: np.ndarray, yaw: float, size: int, rng: np.random
     tan = math.tan(math.radians(FOV_DEG) / 2)
     d = max(half[0], half[1]) / (tan * 0.86) + half[2]
     d *= rng.uniform(1.0, 1.08)
-    T = -Rg @ np.zeros(3) - c + np.array([0.0, 0.0, d])
+    T = np.array([0.0, 0.0, d]) - c  # the framed centre lands on the optical axis at depth d
     T[:2] += rng.uniform(-0.03, 0.03, 2)
     cam = Camera.from_fov(size, size, FOV_DEG)
     return Rg, T, cam
