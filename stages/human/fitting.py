@@ -27,7 +27,9 @@ FIT_JOINTS = ("spine1", "spine2", "spine3", "neck", "head", "left_collar", "righ
               "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip",
               "left_knee", "right_knee", "left_ankle", "right_ankle")
 PRIOR_WEIGHT = {"spine1": 4.0, "spine2": 4.0, "spine3": 4.0, "neck": 3.0, "head": 3.0, "left_collar": 6.0,
-                "right_collar": 6.0, "left_wrist": 2.0, "right_wrist": 2.0, "left_ankle": 2.0, "right_ankle": 2.0}
+                "right_collar": 6.0, "left_wrist": 2.0, "right_wrist": 2.0, "left_ankle": 2.0, "right_ankle": 2.0,
+                # arms and legs move a lot: a stiff prior there makes the free global yaw absorb limb motion
+                "left_shoulder": 0.3, "right_shoulder": 0.3, "left_hip": 0.3, "right_hip": 0.3}
 # (joint, child joint whose direction defines the limb, flexion sign: elbows bend forward = negative angle
 #  about n = limb x back; knees bend backward = positive angle)
 HINGES = (("left_elbow", "left_wrist", -1.0), ("right_elbow", "right_wrist", -1.0),
@@ -42,11 +44,11 @@ class FitConfig:
     global_steps: int = 25  # per start: orientation + translation on torso keypoints
     probe_steps: int = 40  # per start: + pose
     yaw_starts: tuple[float, ...] = (0.0, -0.6, 0.6)  # radians, relative to the facing estimate
-    silhouette_steps: int = 50
+    silhouette_steps: int = 100
     lr: float = 0.03
     lr_decay: float = 0.1  # final lr = lr * lr_decay
     keypoint_weight: float = 1.0
-    silhouette_weight: float = 1.0
+    silhouette_weight: float = 2.0
     pose_prior_weight: float = 3e-3
     hinge_weight: float = 0.05
     shape_prior_weight: float = 2e-3

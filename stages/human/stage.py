@@ -34,7 +34,7 @@ class HumanParams:
     body_model: str = "auto"  # auto | anny | smplx
     n_gaussians: int = 40_000
     steps: int = 150
-    silhouette_steps: int = 50
+    silhouette_steps: int = 100
     starts: int = 3  # yaw multi-start (0, -0.6, +0.6 rad around the facing estimate)
     global_steps: int = 25  # per start
     probe_steps: int = 40  # per start

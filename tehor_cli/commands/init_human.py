@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
         body_model: str = typer.Option("auto", "--body-model", help="auto|anny|smplx (auto: smplx with --smplx-dir)"),
         n_gaussians: int = typer.Option(40_000, "--n-gaussians", help="number of human Gaussians"),
         steps: int = typer.Option(150, "--steps", help="fitting steps after the multi-start"),
-        silhouette_steps: int = typer.Option(50, "--silhouette-steps", help="last steps that also fit the silhouette "
+        silhouette_steps: int = typer.Option(100, "--silhouette-steps", help="last steps that also fit the silhouette "
                                                                             "and the shape (0: keypoints only)"),
         starts: int = typer.Option(3, "--starts", help="yaw multi-start count (monocular keypoints leave the turn's "
                                                        "sign ambiguous; the best start is kept)"),
