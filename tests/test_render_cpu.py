@@ -224,3 +224,36 @@ def test_binning_fills_every_counted_slot_even_for_footprints_between_pixel_cent
     lib.tehor_bin_fill(3, _ptr(rects), _ptr(depths), W, H, _ptr(offsets), _ptr(lists))
     assert total == 1 and lists.tolist() == [1]
     assert rects[0].tolist() == [0, 0, -1, -1] and rects[1].tolist() == [18, 3, 21, 6]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_cpu_matches_float64_torch_on_random_mixed_scenes(seed):
+    """Fuzz: tiny (sub-pixel, between pixel centres), huge, elongated, faint (near 1/255) and dense
+    splats mixed, against the torch backend in float64 (for ill-conditioned covariances float32
+    torch itself is off by ~1e-4; the C++ projection computes in double).  A splat whose alpha lies
+    within float32 rounding of the 1/255 cut (or a pixel whose T is at the 1e-4 stop) may flip in
+    or out, which changes that pixel by up to ~1/255; so 99.9 % of pixels must agree to 1e-5."""
+    gen = torch.Generator().manual_seed(100 + seed)
+    n = int(torch.randint(1, 400, (1,), generator=gen))
+    W, H = (int(v) for v in torch.randint(1, 50, (2,), generator=gen))
+    g = random_scene(n, seed=seed, dtype=torch.float32, log_scale=math.log(0.02), spread=1.2)
+    g.log_scales = g.log_scales + 1.2 * torch.randn(n, 3, generator=gen)  # sub-pixel .. image-sized
+    g.opacity_logits = 4.0 * torch.randn(n, generator=gen)  # includes alphas just around 1/255
+    K = intrinsics(W, H, dtype=torch.float64)
+    groups = torch.arange(n) % 2
+    wr, wa = torch.rand(H, W, 3, generator=gen, dtype=torch.float64), torch.rand(H, W, generator=gen, dtype=torch.float64)
+    res = {}
+    for be, dtype in (("torch", torch.float64), ("cpu", torch.float32)):
+        ga = requires_grad(g.to(dtype=dtype))
+        out = render(ga, torch.eye(4, dtype=dtype), K.to(dtype), W, H, background=torch.tensor([0.1, 0.2, 0.3], dtype=dtype),
+                     groups=groups, n_groups=2, backend=be, mip_2d=bool(seed % 2))
+        loss = (out.rgb * wr.to(dtype)).sum() + (out.alpha * wa.to(dtype)).sum() + (out.group_alpha[1] * wa.to(dtype)).sum()
+        loss.backward()
+        res[be] = (out, grads(ga))
+    (a, ga), (b, gb) = res["torch"], res["cpu"]
+    assert b.backend == "cpu"
+    for k in ("rgb", "alpha", "group_alpha"):
+        diff = (getattr(a, k) - getattr(b, k).double()).abs().detach().flatten()
+        assert torch.quantile(diff, 0.999) < 1e-5 and diff.max() < 5e-3, k
+    for k in ga:
+        assert rel_err(gb[k].double(), ga[k]) < 1e-4, k
