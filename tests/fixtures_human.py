@@ -77,3 +77,42 @@ def synthetic_person(body, width: int = 360, height: int = 480, noise_px: float 
     kp = np.concatenate([uv.numpy(), np.ones((17, 1), np.float32)], 1).astype(np.float32)
     return {"image": out.rgb.numpy().astype(np.float32), "mask": out.alpha.numpy() > 0.5, "keypoints": kp,
             "camera": cam, "params": p}
+
+
+SMPLX_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 15, 15, 15, 20, 25, 26, 20,
+                 28, 29, 20, 31, 32, 20, 34, 35, 20, 37, 38, 21, 40, 41, 21, 43, 44, 21, 46, 47, 21, 49, 50, 21, 52, 53]
+
+
+def fake_smplx_model(folder, seed: int = 0, n_vertices: int = 10475):
+    """Write a random-weight SMPL-X model file (the real layout, made-up numbers) as folder/SMPLX_NEUTRAL.npz.
+
+    Joints sit on a stick figure so that the rig is plausible; vertices scatter around the joints and
+    are skinned to their nearest joints.  Good for testing loading and the forward pass against the
+    smplx package's own, not for looking at.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    J = len(SMPLX_PARENTS)
+    joints = np.zeros((J, 3))
+    for j in range(1, J):
+        joints[j] = joints[SMPLX_PARENTS[j]] + rng.normal(0, 0.08, 3) + np.array([0.0, 0.05, 0.0])
+    owner = rng.integers(0, J, n_vertices)
+    v = joints[owner] + rng.normal(0, 0.03, (n_vertices, 3))
+    weights = np.zeros((n_vertices, J))
+    weights[np.arange(n_vertices), owner] = 0.7
+    weights[np.arange(n_vertices), [SMPLX_PARENTS[o] if o > 0 else 0 for o in owner]] += 0.3
+    reg = np.zeros((J, n_vertices))
+    for j in range(J):
+        ids = np.nonzero(owner == j)[0][:20]
+        reg[j, ids] = 1.0 / len(ids)
+    faces = rng.integers(0, n_vertices, (4000, 3))
+    data = dict(
+        v_template=v, f=faces.astype(np.int64), J_regressor=reg, weights=weights,
+        kintree_table=np.stack([np.array([2**32 - 1] + SMPLX_PARENTS[1:]), np.arange(J)]).astype(np.int64),
+        shapedirs=rng.normal(0, 0.01, (n_vertices, 3, 20)), posedirs=rng.normal(0, 0.002, (n_vertices, 3, 486)),
+        hands_componentsl=np.eye(45), hands_componentsr=np.eye(45), hands_meanl=np.zeros(45), hands_meanr=np.zeros(45),
+        lmk_faces_idx=np.arange(51), lmk_bary_coords=np.full((51, 3), 1 / 3),
+    )
+    np.savez(folder / "SMPLX_NEUTRAL.npz", **data)
+    return folder

@@ -138,7 +138,8 @@ class SmplxBody(BodyModel):
         A[:, :3, 3] = G[:, :3, 3] - (G[:, :3, :3] @ J[:, :, None]).squeeze(-1)
         j0 = J[0]
         back = rigid(C.T, j0)  # canonical -> SMPL-X rest
-        transforms = self._C4 @ A @ back
+        recentre = rigid(torch.eye(3), -j0)  # posed SMPL-X keeps the pelvis at J0; the body frame has it at the origin
+        transforms = self._C4 @ recentre @ A @ back
         return {"transforms": transforms, "rest_vertices": (v_shaped - j0) @ C.T,
                 "skin_vertices": (v_posed - j0) @ C.T, "rest_joints": (J - j0) @ C.T}
 
