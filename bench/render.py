@@ -8,6 +8,11 @@ Each (N, res, backend) runs in its own subprocess so its peak RSS is its own.
 
     .venv/bin/python bench/render.py                    # full table (2 threads)
     .venv/bin/python bench/render.py --n 60000 --res 256 --backends cpu
+
+The rows run with ``OMP_WAIT_POLICY=PASSIVE`` unless the variable is already set (``--omp-wait-policy``
+overrides): on a shared, oversubscribed machine OpenMP's default spin-waiting makes every
+multi-threaded torch op wait for descheduled threads (measured here at load ~14 on 2 cores: 10k
+Gaussians at 256^2, 2 threads, forward+backward 1050 ms with spinning vs 60 ms passive).
 """
 
 from __future__ import annotations
@@ -87,7 +92,7 @@ def run_one(n: int, res: int, backend: str, repeats: int, warmup: int, threads: 
     return {
         "n": n, "res": res, "backend": out.backend,
         "fwd_ms": 1000 * statistics.median(t_f), "fwd_bwd_ms": 1000 * statistics.median(t_fb),
-        "fwd_bwd_min_ms": 1000 * min(t_fb),
+        "fwd_bwd_min_ms": 1000 * min(t_fb), "fwd_min_ms": 1000 * min(t_f),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_setup_mb": rss_before, "visible": out.n_visible, "coverage": float(out.alpha.mean()),
     }
@@ -102,6 +107,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file")
+    ap.add_argument("--omp-wait-policy", default=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
+                    help="OMP_WAIT_POLICY for the benchmark processes (default PASSIVE)")
     ap.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.repeats < 5:
@@ -121,7 +128,8 @@ def main() -> None:
             for be in a.backends:
                 cmd = [sys.executable, __file__, "--one", "--n", str(n), "--res", str(res), "--backends", be,
                        "--repeats", str(a.repeats), "--warmup", str(a.warmup), "--threads", str(a.threads)]
-                p = subprocess.run(cmd, capture_output=True, text=True)
+                env = dict(os.environ, OMP_WAIT_POLICY=a.omp_wait_policy)
+                p = subprocess.run(cmd, capture_output=True, text=True, env=env)
                 if p.returncode != 0:
                     print(f"N={n} res={res} {be}: failed: {p.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
                     continue
@@ -130,14 +138,18 @@ def main() -> None:
     if a.json:
         a.json.write_text(json.dumps(rows, indent=2) + "\n")
     _print_table(rows, a)
+    if os.getloadavg()[0] > (os.cpu_count() or 1):
+        print("note: the machine was busy (load average above the CPU count); timings are inflated")
 
 
 def _print_table(rows: list[dict], a) -> None:
     by = {(r["n"], r["res"], r["backend"]): r for r in rows}
-    print(f"\nrender bench: median of {a.repeats} runs after {a.warmup} warm-up, {a.threads} threads, "
-          f"torch {__import__('torch').__version__}")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"\nrender bench: median of {a.repeats} runs after {a.warmup} warm-up (and the fastest, 'min'), "
+          f"{a.threads} threads, OMP_WAIT_POLICY={a.omp_wait_policy}, torch {__import__('torch').__version__}, "
+          f"{os.cpu_count()} CPUs, load {load:.1f} at the end")
     hdr = f"{'N':>7} {'res':>5} | {'torch fwd':>10} {'torch f+b':>10} {'torch RSS':>10} | " \
-          f"{'cpu fwd':>8} {'cpu f+b':>8} {'cpu RSS':>8} | {'f+b ratio':>9} | {'cover':>5}"
+          f"{'cpu fwd':>8} {'cpu f+b':>8} {'(min)':>8} {'cpu RSS':>8} | {'f+b ratio':>9} | {'cover':>5}"
     print(hdr)
     print("-" * len(hdr))
     for n in a.n:
@@ -151,6 +163,7 @@ def _print_table(rows: list[dict], a) -> None:
             cover = (c or t or {}).get("coverage")
             print(f"{n:>7} {res:>4}² | {f(t, 'fwd_ms', ' ms'):>10} {f(t, 'fwd_bwd_ms', ' ms'):>10} "
                   f"{f(t, 'peak_rss_mb', ' MB'):>10} | {f(c, 'fwd_ms', ' ms'):>8} {f(c, 'fwd_bwd_ms', ' ms'):>8} "
+                  f"{f(c, 'fwd_bwd_min_ms', ' ms'):>8} "
                   f"{f(c, 'peak_rss_mb', ' MB'):>8} | {ratio:>9} | {cover if cover is None else round(cover, 2)!s:>5}")
 
 
