@@ -159,3 +159,23 @@ def test_bad_inputs_give_one_line_errors(ws, tmp_path):
     (ws / "masks/human.png").unlink()
     with pytest.raises(UsageError, match="masks/human.png"):
         _run(ws, tmp_path, backend="none")
+
+
+def test_cli_runs_the_stage_and_reports_bad_flags(ws):
+    typer_testing = pytest.importorskip("typer.testing")
+    from tehor_cli.app import app
+
+    runner = typer_testing.CliRunner()
+    bad = runner.invoke(app, ["optimize", str(ws), "--steps", "0"])
+    assert bad.exit_code == 2 and "--steps 0" in bad.output
+    bad = runner.invoke(app, ["optimize", str(ws), "--relation", "maybe"])
+    assert bad.exit_code == 2 and "--relation" in bad.output
+    ok = runner.invoke(app, ["optimize", str(ws), "--steps", "2", "--resolution", str(SIZE), "--turntable-frames", "2",
+                             "--guidance", "none", "--device", "cpu"])
+    assert ok.exit_code == 0, ok.output
+    assert (ws / "optimize/object_pose.json").is_file() and (ws / "optimize/turntable.gif").is_file()
+    manifest = json.loads((ws / "manifest.json").read_text())
+    assert manifest["stages"]["optimize"]["backend"] == "none"
+    again = runner.invoke(app, ["optimize", str(ws), "--steps", "2", "--resolution", str(SIZE), "--turntable-frames", "2",
+                                "--guidance", "none", "--device", "cpu"])
+    assert again.exit_code == 0 and "up to date" in again.output
