@@ -215,3 +215,22 @@ def test_smplx_without_files_is_backend_unavailable(tmp_path):
         load_body_model("smplx", smplx_dir=tmp_path)
     with pytest.raises(ValueError, match="unknown body model"):
         load_body_model("smpl")
+
+
+def test_keypoint_only_forward_matches_full_forward_and_gradients(anny_body):
+    b = anny_body
+    torch.manual_seed(3)
+    p = b.default_params()
+    p.pose = 0.2 * torch.randn(b.n_bones, 3)
+    p.transl = torch.tensor([0.0, 0.1, 3.0])
+    p.requires_grad_(True)
+    full, light = b.forward(p), b.forward(p, vertices=False)
+    assert light.vertices is None
+    assert torch.allclose(b.keypoints_coco17(full), b.keypoints_coco17(light), atol=1e-5)
+    assert torch.allclose(full.joints, light.joints, atol=1e-5)
+    w = torch.randn(17, 3)
+    ga = torch.autograd.grad((b.keypoints_coco17(full) * w).sum(), [p.pose, p.global_orient, p.transl])
+    gb = torch.autograd.grad((b.keypoints_coco17(light) * w).sum(), [p.pose, p.global_orient, p.transl])
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.allclose(x, y, atol=1e-4)
+    assert (b.coco_regressor > 0).sum(1).max() <= 64 and torch.allclose(b.coco_regressor.sum(1), torch.ones(17))

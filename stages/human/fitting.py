@@ -214,7 +214,7 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
 
     def objective(st, with_pose: bool, with_shape: bool, with_sil: bool) -> tuple[torch.Tensor, dict]:
         params = params_of(st, with_shape)
-        out = body.forward(params)
+        out = body.forward(params, vertices=False)  # keypoints + rig only; the silhouette uses the Gaussians
         kl = keypoint_loss(out, None if with_pose or vis[TORSO].sum() < 3 else TORSO)
         total = cfg.keypoint_weight * kl
         rec = {"keypoints": float(kl.detach())}

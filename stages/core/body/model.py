@@ -125,15 +125,33 @@ class BodyModel:
             p.shape = shape
         return self._canonical(p.pose, p.shape, p.extra)["rest_vertices"]
 
-    def forward(self, params: BodyParams) -> BodyOutput:
-        """Pose the body (differentiable w.r.t. every tensor of ``params``)."""
+    def forward(self, params: BodyParams, vertices: bool = True) -> BodyOutput:
+        """Pose the body (differentiable w.r.t. every tensor of ``params``).
+
+        ``vertices=False``: skin only the vertices the joints' landmarks and COCO-17 keypoints need
+        (for keypoint-only fitting); ``out.vertices`` is then None.
+        """
         c = self._canonical(params.pose, params.shape, params.extra)
         G = rigid(axis_angle_to_matrix(params.global_orient), params.transl)
         T = G @ c["transforms"]
-        vertices = lbs(c["skin_vertices"], self.dense_skin_weights, T)
         heads = (T[:, :3, :3] @ c["rest_joints"][:, :, None]).squeeze(-1) + T[:, :3, 3]
-        joints = torch.cat([heads, vertices[self.landmark_vertices]], 0)
-        return BodyOutput(vertices=vertices, joints=joints, bone_transforms=T, rest_vertices=c["rest_vertices"])
+        if vertices:
+            verts = lbs(c["skin_vertices"], self.dense_skin_weights, T)
+            landmarks, coco = verts[self.landmark_vertices], self.coco_regressor @ verts
+        else:
+            ids, weights = self._keypoint_support
+            sub = lbs(c["skin_vertices"][ids], self.dense_skin_weights[ids], T)
+            verts, landmarks, coco = None, sub[: len(self.landmark_vertices)], weights @ sub
+        joints = torch.cat([heads, landmarks], 0)
+        return BodyOutput(vertices=verts, joints=joints, bone_transforms=T, rest_vertices=c["rest_vertices"], coco17=coco)
+
+    @cached_property
+    def _keypoint_support(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vertex ids (landmarks first, then the COCO regressor's non-zero columns) and the regressor on them."""
+        support = torch.nonzero(self.coco_regressor.abs().sum(0) > 0).flatten()
+        ids = torch.cat([self.landmark_vertices, support])
+        weights = torch.cat([torch.zeros(17, len(self.landmark_vertices)), self.coco_regressor[:, support]], 1)
+        return ids, weights
 
     __call__ = forward
 
@@ -152,7 +170,7 @@ class BodyModel:
 
     def keypoints_coco17(self, out: BodyOutput) -> torch.Tensor:
         """COCO-17 keypoints (17, 3) in world space, regressed from the posed vertices."""
-        return self.coco_regressor @ out.vertices
+        return out.coco17 if out.coco17 is not None else self.coco_regressor @ out.vertices
 
     @cached_property
     def vertex_parts(self) -> torch.Tensor:

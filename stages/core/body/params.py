@@ -99,13 +99,16 @@ class BodyOutput:
 
     vertices (V, 3) world; joints (J + E, 3) world — the J bone heads then E surface landmarks
     (``body.joint_names``); bone_transforms (J, 4, 4) canonical -> world (skinning transforms);
-    rest_vertices (V, 3) canonical (rest pose, this shape, body frame, root joint at the origin).
+    rest_vertices (V, 3) canonical (rest pose, this shape, body frame, root joint at the origin);
+    coco17 (17, 3) world COCO-17 keypoints.  ``body.forward(params, vertices=False)`` skips skinning
+    the mesh (``vertices`` is then None) and skins only the keypoint regressor's support.
     """
 
-    vertices: torch.Tensor
+    vertices: torch.Tensor | None
     joints: torch.Tensor
     bone_transforms: torch.Tensor
     rest_vertices: torch.Tensor
+    coco17: torch.Tensor | None = None
 
     def __iter__(self):
         return iter(getattr(self, f.name) for f in fields(self))
