@@ -21,7 +21,14 @@ from stages.core.body.rotations import (
     quat_multiply,
     quat_to_matrix,
 )
-from stages.core.body.skinning import blend_quats, blend_quats_reference, densify, lbs, lbs_reference, sparsify
+from stages.core.body.skinning import (
+    blend_quats,
+    blend_quats_reference,
+    densify,
+    lbs,
+    lbs_reference,
+    sparsify,
+)
 from stages.core.body.vocabulary import CENTRAL, PARTS, mirror, normalize_part
 
 anny_body = pytest.fixture(scope="session")(fixtures_human.anny)
