@@ -179,3 +179,26 @@ def test_cli_runs_the_stage_and_reports_bad_flags(ws):
     again = runner.invoke(app, ["optimize", str(ws), "--steps", "2", "--resolution", str(SIZE), "--turntable-frames", "2",
                                 "--guidance", "none", "--device", "cpu"])
     assert again.exit_code == 0 and "up to date" in again.output
+
+
+def test_relation_prior_is_integrated(ws, tmp_path):
+    cap = json.loads((ws / "caption.json").read_text())
+    cap["relations"] = [{"relation": "holding", "subject": ["right hand"], "confidence": 1.0, "mode": "any"}]
+    (ws / "caption.json").write_text(json.dumps(cap))
+    from stages.optimize.loop import OptimConfig, Optimization
+    from stages.optimize.losses import LossWeights
+    from stages.optimize.stage import OptimizeParams, load_inputs, relation_term
+
+    ctx = StageContext(ws=ws, out=ws / "unused", stage="optimize")
+    loaded = load_inputs(ctx, OptimizeParams(), SIZE)
+    with torch.no_grad():  # move the object 30 cm away from the hand so that "holding" is violated
+        loaded.scene.pose.t += torch.tensor([-0.3, 0.0, 0.0])
+    weights = LossWeights(rgb=0, mask=0, appr=0, contact=0, collision=0, relation=1.0)
+    loop = Optimization(loaded.scene, loaded.targets, OptimConfig(weights=weights),
+                        extra_terms={"relation": relation_term(cap["relations"], loaded.canon_bounds)})
+    terms, _ = loop.losses(loop.scene.forward(), 0)
+    assert float(terms["relation"].detach()) > 0
+    terms["relation"].backward()
+    assert loop.scene.pose.t.grad.abs().sum() > 0
+    res, out = _run(ws, tmp_path, backend="none", steps=2, relation="on")
+    assert "relation" in (out / "optimize/losses.csv").read_text().splitlines()[0]
