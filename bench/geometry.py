@@ -47,7 +47,13 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from stages.core.geometry import chamfer_cm, nearest_distance, winding_number
+    from stages.core.geometry import (
+        chamfer_cm,
+        closest_on_mesh,
+        nearest_distance,
+        winding_number,
+        winding_number_numpy,
+    )
     from stages.mesh.contact_shift import contact_consistent_shift
 
     ap = argparse.ArgumentParser()
@@ -79,7 +85,11 @@ def main() -> None:
                 lambda m=mesh: nearest_distance(q, m, method="brute").sum().backward(), 1 if mesh is big else a.repeats)
     wq = rng.uniform(-1.0, 1.0, size=(10000, 3))
     row("winding_number (AABB prefilter)", "10k pts x 5k faces", lambda: winding_number(wq, small))
-    row("winding_number (no prefilter, ref)", "10k pts x 5k faces", lambda: winding_number(wq, small, prefilter=False))
+    row("winding_number (no prefilter, ref)", "10k pts x 5k faces", lambda: winding_number(wq, small, prefilter=False), 1)
+    row("winding_number_numpy (prefilter; inside_mask)", "10k pts x 5k faces",
+        lambda: winding_number_numpy(wq, small, prefilter=True))
+    row("closest_on_mesh max_distance=5cm (contact)", "10k pts x 82k faces",
+        lambda: closest_on_mesh(q.detach().numpy(), big, max_distance=0.05))
     other = blob(4, seed=1)
     row("chamfer_cm (points mode)", "10k + 10k samples", lambda: chamfer_cm(small, other))
     row("chamfer_cm (surface mode)", "10k + 10k samples", lambda: chamfer_cm(small, other, mode="surface"), 3)
