@@ -107,6 +107,8 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
         "10k surface samples), Contact = F1 of human vertices within 5 cm of the object, Collision = % of "
         "human vertices inside the object.  *Before optim.* is the state the init stages produce "
         "(keypoint fit + weight-free object pose search).",
+        f"Stage settings changed from their defaults: {meta.get('stage_overrides') or 'none'}"
+        + ("" if meta.get("complete", True) else "  **(partial run: not every scene has finished)**"),
         "",
         "| Scenes | | " + " | ".join(LABELS[k] for k in METRIC_KEYS) + " |",
         "|---|---|" + "---|" * len(METRIC_KEYS),
@@ -149,7 +151,10 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=ROOT / ".cache" / "bench_hoi", help="scenes and workspaces")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs", help="where results.{json,md} and images/ go")
     ap.add_argument("--force", action="store_true", help="rerun every stage")
+    ap.add_argument("--fit-starts", type=int, default=None, help="init-human multi-start count (default: the stage's)")
+    ap.add_argument("--fit-steps", type=int, default=None, help="init-human final fit steps (default: the stage's)")
     args = ap.parse_args()
+    extra = {"init-human": {k: v for k, v in (("starts", args.fit_starts), ("steps", args.fit_steps)) if v is not None}}
 
     from stages.synth.recipes import CONTACT
     from stages.synth.scene import generate_scene, write_scene
@@ -168,7 +173,8 @@ def main() -> int:
             write_scene(scene, folder / "scene")
             row |= {"group": "contact" if scene.info["contact_scenario"] else "non-contact",
                     "object": scene.info["object_word"], "seconds": {"generate": time.perf_counter() - t}}
-            run = run_pipeline_on_scene(folder / "scene", folder / "ws", optimize_steps=args.steps, force=args.force)
+            run = run_pipeline_on_scene(folder / "scene", folder / "ws", optimize_steps=args.steps, force=args.force,
+                                        extra=extra)
             row["seconds"] |= run.seconds
             row["before"], row["after"] = run.before, run.after
             if not picture_done and row["group"] == "contact" and run.before and run.after:
@@ -179,18 +185,25 @@ def main() -> int:
             row["error"] = f"{type(e).__name__}: {e}"
             print(f"  failed: {row['error']}", flush=True)
         rows.append(row)
+        report(rows, args, time.perf_counter() - t_all, extra, final=i + 1 == args.scenes)
+    return 0
+
+
+def report(rows: list[dict], args, total_s: float, extra: dict, final: bool) -> None:
+    """Write docs/results.{json,md} for the rows so far (after every scene, so a stopped run keeps its results)."""
     summary = summarize(rows)
     chk = checks(summary)
     meta = {"n_scenes": len(rows), "size": args.size, "steps": args.steps, "date": time.strftime("%Y-%m-%d %H:%M"),
-            "total_s": time.perf_counter() - t_all, "machine": f"{os.cpu_count()} CPU cores"}
+            "total_s": total_s, "machine": f"{os.cpu_count()} CPU cores (shared)", "stage_overrides": extra,
+            "complete": final}
     args.docs.mkdir(parents=True, exist_ok=True)
     (args.docs / "results.json").write_text(json.dumps(
         {"meta": meta, "summary": summary, "checks": [{"check": d, "passed": ok, "values": v} for d, ok, v in chk],
          "scenes": rows}, indent=2, default=float) + "\n")
     md = markdown(summary, rows, chk, meta)
     (args.docs / "results.md").write_text(md)
-    print(md)
-    return 0
+    if final:
+        print(md)
 
 
 def write_picture(folder: Path, scene, path: Path) -> None:
