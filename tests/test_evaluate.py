@@ -95,7 +95,7 @@ def test_no_contact_policies_and_point_cloud_prediction():
     assert score_sample(ph, po, gt, n=1000)["contact_f1"] is None
     assert score_sample(ph, po, gt, n=1000, no_contact="score")["contact_f1"] == 1.0
     pc = score_sample(Shape(np.asarray(human.vertices)), Shape(np.asarray(box.vertices)), gt, n=1000)
-    assert pc["contact_f1"] is None and pc["collision"] is None
+    assert pc["contact_f1"] is None and pc["collision"] is None and pc["gt_has_contact"] is False
     assert "Gaussian" in pc["conventions"]["contact"]
 
 

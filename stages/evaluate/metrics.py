@@ -40,15 +40,15 @@ def score_sample(pred_h: Shape, pred_o: Shape, gt: GroundTruth, *, align_mode: s
     }
 
     # contact: predicted on the predicted human, scored on the GT human's vertices
+    if gt.contact is not None:
+        gt_contact, gt_source = gt.contact, "human_contact.npy labels"
+    else:
+        gt_contact = contact_vertices(gt_h.v, (gt_o.v, gt_o.f), thresh)
+        gt_source = f"GT human vertices within {thresh * 100:g} cm of the GT object surface"
     if ph.is_mesh:
         pred_contact = contact_vertices(ph.v, _surface(po), thresh)
         same_topology = len(ph.v) == len(gt_h.v) and ph.f is not None and np.array_equal(ph.f, gt_h.f)
         on_gt = pred_contact if same_topology else transfer_contact(gt_h.v, (ph.v, ph.f), pred_contact)
-        if gt.contact is not None:
-            gt_contact, gt_source = gt.contact, "human_contact.npy labels"
-        else:
-            gt_contact = contact_vertices(gt_h.v, (gt_o.v, gt_o.f), thresh)
-            gt_source = f"GT human vertices within {thresh * 100:g} cm of the GT object surface"
         c = contact_f1(on_gt, gt_contact, no_contact=no_contact)
         out |= {"contact_precision": c["precision"], "contact_recall": c["recall"], "contact_f1": c["f1"],
                 "contact_counts": {"tp": c["tp"], "pred": c["n_pred"], "gt": c["n_gt"],
@@ -59,8 +59,8 @@ def score_sample(pred_h: Shape, pred_o: Shape, gt: GroundTruth, *, align_mode: s
                     "closest to it, after alignment")
     else:
         out |= {"contact_precision": None, "contact_recall": None, "contact_f1": None,
-                "gt_has_contact": bool(gt.contact.any()) if gt.contact is not None else None}
-        gt_source, transfer = None, None
+                "gt_has_contact": bool(gt_contact.any())}
+        transfer = None
 
     # collision: share of predicted human vertices (or points) inside the predicted object
     if coll_obj is not None:
@@ -77,7 +77,7 @@ def score_sample(pred_h: Shape, pred_o: Shape, gt: GroundTruth, *, align_mode: s
                         f"prediction and GT; point clouds used as given; mode={cd_mode} "
                         "(points: sample-to-sample, surface: samples to the exact other surface)"),
         "alignment": how,
-        "contact": (None if gt_source is None else {
+        "contact": ({
             "threshold_m": thresh,
             "predicted": f"predicted human vertices within {thresh * 100:g} cm of the predicted object surface "
                          "(exact point-to-triangle distance)",
