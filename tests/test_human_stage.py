@@ -131,3 +131,23 @@ def test_colouring_prefers_visible_pixels(anny_body, person):
     assert 0.2 < visible.mean() < 0.7  # the front half, roughly
     assert torch.allclose(rgb[:, 0], torch.ones(len(hg)), atol=1e-4)  # hidden ones filled from visible ones
     assert rgb[:, 1:].abs().max() < 1e-4
+
+
+def test_import_gaussians_skips_colouring(tmp_path, person, anny_body):
+    from stages.core.body import HumanGaussians
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    src = HumanGaussians.create(anny_body, n=800, seed=4)
+    src.rgb = torch.tensor([0.1, 0.8, 0.2]).expand(800, 3).clone()
+    ply = tmp_path / "lhm.ply"
+    from stages.core.ply import write_ply
+
+    write_ply(ply, src.canonical().detach())
+    ws, files = _workspace(tmp_path, person)
+    run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], mask=files["mask"], gaussians=ply, **TINY))
+    hg = HumanGaussians.load(ws / "human/gaussians.ply", ws / "human/binding.npz", anny_body)
+    assert len(hg) == 800
+    assert torch.allclose(hg.rgb, src.rgb, atol=1e-5)  # colours kept, not re-sampled from the image
+    manifest = json.loads((ws / "manifest.json").read_text())
+    assert "imported 800" in json.dumps(manifest)
