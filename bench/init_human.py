@@ -22,6 +22,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 for var, sub in {"ANNY_CACHE_DIR": "anny", "WARP_CACHE_PATH": "warp", "TEHOR_CACHE_DIR": "tehor"}.items():
     os.environ.setdefault(var, str(ROOT / ".cache" / sub))
+# OpenMP threads that spin while waiting collapse on an oversubscribed machine (10-50x slower small ops);
+# must be set before torch loads.  Override with OMP_WAIT_POLICY=ACTIVE to compare.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def median_ms(fn, n=7):
@@ -52,7 +55,8 @@ def main() -> None:
 
     t = time.perf_counter()
     body = load_body_model("anny")
-    print(f"Anny build (cache warm): {time.perf_counter() - t:.1f} s;  torch threads: {torch.get_num_threads()}")
+    print(f"Anny build (cache warm): {time.perf_counter() - t:.1f} s;  torch threads: {torch.get_num_threads()}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, load average {os.getloadavg()[0]:.1f}")
 
     # ---- pieces -------------------------------------------------------------------------
     p = known_pose(body)
