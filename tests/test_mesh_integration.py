@@ -21,7 +21,7 @@ def test_optimize_to_mesh_evaluate_chain(tmp_path):
     from tehor_cli.runner import run_stage
 
     ws = tmp_path / "ws"
-    truth = make_hoi_workspace(ws, size=96, n_human=3000, n_object=1500)
+    truth = make_hoi_workspace(ws)
     run_stage(OPTIMIZE, ws, with_overrides(OPTIMIZE.params(), steps=2))
     run_stage(TO_MESH, ws, MeshParams())
     info = json.loads((ws / "mesh/mesh_info.json").read_text())
