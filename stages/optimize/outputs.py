@@ -55,7 +55,7 @@ def plot_losses(history: list[dict[str, float]], terms=PLOT_TERMS, panel=(320, 1
                for j in range(len(v)) if ok[j]]
         if len(pts) > 1:
             draw.line(pts, fill=(30, 90, 200), width=2)
-        fmt = (lambda e: f"1e{e:.1f}") if log else (lambda e: f"{e:.3g}")
+        fmt = (lambda e: f"{10 ** e:.3g}") if log else (lambda e: f"{e:.3g}")
         draw.text((x0 + 4, y0 + 3), f"{name}{' (log)' if log else ''}", fill=(0, 0, 0))
         draw.text((x0 + 2, top), fmt(hi), fill=(90, 90, 90))
         draw.text((x0 + 2, bottom - 10), fmt(lo), fill=(90, 90, 90))
