@@ -9,7 +9,6 @@ from __future__ import annotations
 import importlib
 import traceback
 
-import click
 import typer
 from typer.core import TyperGroup
 
@@ -26,10 +25,10 @@ COMMANDS = [
 class TehorGroup(TyperGroup):
     """Turns TehorError into a one-line message and its exit code; other errors into exit 1."""
 
-    def list_commands(self, ctx: click.Context) -> list[str]:  # keep registration order in --help
+    def list_commands(self, ctx) -> list[str]:  # keep registration order in --help
         return list(self.commands)
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except TehorError as e:
@@ -42,9 +41,9 @@ class TehorGroup(TyperGroup):
         except KeyboardInterrupt:
             console.print("[yellow]interrupted[/] (the workspace keeps its previous state)")
             raise typer.Exit(130) from None
-        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
-            raise
         except Exception as e:
+            if type(e).__module__.startswith(("typer", "click")):  # --help, usage errors, typer.Exit
+                raise
             if STATE["verbose"]:
                 console.print(traceback.format_exc(), markup=False)
             console.print(

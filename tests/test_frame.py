@@ -298,3 +298,16 @@ def test_import_tehor_cli_is_light():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "", f"import tehor_cli imported {r.stdout.strip()}"
+
+
+@pytest.mark.parametrize(
+    "cmd", ["caption", "init-human", "init-object", "inpaint-bg", "optimize", "to-mesh", "evaluate", "run", "status", "demo"]
+)
+def test_every_subcommand_help_exits_zero(cmd):
+    from typer.testing import CliRunner
+
+    from tehor_cli.app import app
+
+    r = CliRunner().invoke(app, [cmd, "--help"])
+    assert r.exit_code == 0, r.output
+    assert "Usage" in r.output and "internal error" not in r.output
