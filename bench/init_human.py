@@ -69,21 +69,28 @@ def main() -> None:
         q = p.clone().requires_grad_(True)
         body.keypoints_coco17(body.forward(q)).sum().backward()
 
-    def posed_fast():
-        with torch.no_grad():
-            lbs(x, hg.dense_weights, T)
-            blend_quats(hg.dense_weights, bone_quats(T), hg._dominant)
+    def posed_fast(grad=False):
+        Tg = T.clone().requires_grad_(grad)
+        with torch.set_grad_enabled(grad):
+            y = lbs(x, hg.dense_weights, Tg).sum() + blend_quats(hg.dense_weights, bone_quats(Tg), hg._dominant).sum()
+        if grad:
+            y.backward()
 
-    def posed_ref():
-        with torch.no_grad():
-            lbs_reference(x, hg.skin_weights, hg.skin_indices, T)
-            blend_quats_reference(hg.skin_weights, hg.skin_indices, bone_quats(T))
+    def posed_ref(grad=False):
+        Tg = T.clone().requires_grad_(grad)
+        with torch.set_grad_enabled(grad):
+            y = (lbs_reference(x, hg.skin_weights, hg.skin_indices, Tg).sum()
+                 + blend_quats_reference(hg.skin_weights, hg.skin_indices, bone_quats(Tg)).sum())
+        if grad:
+            y.backward()
 
     rows = [
         ("body forward (no grad)", median_ms(lambda: body.forward(p.detach()))),
         ("body forward + backward", median_ms(fwd_bwd_body)),
-        (f"Gaussian skinning {args.n} fast (dense matmul)", median_ms(posed_fast)),
-        (f"Gaussian skinning {args.n} reference (per slot)", median_ms(posed_ref)),
+        (f"Gaussian skinning {args.n} fast (dense matmul), forward", median_ms(posed_fast)),
+        (f"Gaussian skinning {args.n} reference (per slot), forward", median_ms(posed_ref)),
+        (f"Gaussian skinning {args.n} fast, forward + backward", median_ms(lambda: posed_fast(True))),
+        (f"Gaussian skinning {args.n} reference, forward + backward", median_ms(lambda: posed_ref(True))),
         (f"HumanGaussians.create({args.n})", median_ms(lambda: HumanGaussians.create(body, n=args.n), n=3)),
     ]
     print("\n| piece | median ms |\n|---|---|")
