@@ -72,11 +72,11 @@ def look_at(eye, target, up=(0.0, -1.0, 0.0)) -> torch.Tensor:
     up = torch.as_tensor(up, dtype=torch.float32)
     z = target - eye
     z = z / z.norm().clamp_min(1e-12)
-    x = torch.linalg.cross(z, -up)  # camera x (right) = forward x down
+    x = torch.linalg.cross(-up, z)  # camera x (right) = down x forward (OpenCV: x = y × z)
     if x.norm() < 1e-6:  # looking straight along up: pick any perpendicular
-        x = torch.linalg.cross(z, torch.tensor([0.0, 0.0, 1.0]) if abs(float(z[2])) < 0.9 else torch.tensor([1.0, 0.0, 0.0]))
+        x = torch.linalg.cross(torch.tensor([0.0, 0.0, 1.0]) if abs(float(z[2])) < 0.9 else torch.tensor([1.0, 0.0, 0.0]), z)
     x = x / x.norm()
-    y = torch.linalg.cross(z, x)  # camera y (down)
+    y = torch.linalg.cross(z, x)  # camera y (down) = forward x right
     R = torch.stack([x, y, z])  # rows: camera axes in world coordinates
     M = torch.eye(4)
     M[:3, :3] = R
