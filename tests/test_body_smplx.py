@@ -58,3 +58,40 @@ def test_smplx_gradients_and_gaussians(smplx_setup):
     a, b = hg.posed(p.detach()), hg.posed_reference(p.detach())
     assert torch.allclose(a.means, b.means, atol=1e-5)
     assert len(body.part_vertices("left hand")) > 0
+
+
+def test_init_human_imports_smplx_params(tmp_path, smplx_setup):
+    import json
+
+    import numpy as np
+
+    from stages.core.body import BodyParams, HumanGaussians, load_body_model
+    from stages.core.camera import Camera
+    from stages.core.imageio import write_rgb
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    body, ref = smplx_setup
+    folder = tmp_path / "model"
+    folder.mkdir()
+    fake_smplx_model(folder)
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    write_rgb(ws / "input.png", np.full((96, 72, 3), 0.5, np.float32))
+    (ws / "camera.json").write_text(json.dumps({**Camera.from_fov(72, 96).to_dict(), "source": "test"}))
+    d = {"global_orient": [np.pi, 0.0, 0.0], "body_pose": (0.1 * np.ones((1, 63))).tolist(), "betas": [[0.5] * 10],
+         "transl": [0.0, 0.0, 3.0]}
+    params_file = tmp_path / "multihmr.json"
+    params_file.write_text(json.dumps(d))
+    run_stage(STAGE, ws, HumanParams(smplx_params=params_file, smplx_dir=str(folder), n_gaussians=300))
+    p = BodyParams.load(ws / "human/body.npz")
+    assert p.model == "smplx"
+    smplx_body = load_body_model("smplx", smplx_dir=folder)
+    with torch.no_grad():
+        expect = ref(global_orient=torch.tensor([[np.pi, 0.0, 0.0]], dtype=torch.float32),
+                     body_pose=torch.full((1, 63), 0.1), betas=torch.full((1, 10), 0.5),
+                     transl=torch.tensor([[0.0, 0.0, 3.0]])).vertices[0]
+    assert (smplx_body.forward(p).vertices - expect).abs().max() < 1e-4
+    hg = HumanGaussians.load(ws / "human/gaussians.ply", ws / "human/binding.npz", smplx_body)
+    assert len(hg) == 300
+    assert (ws / "human/keypoints.json").is_file() and (ws / "masks/human.png").is_file()
