@@ -23,8 +23,9 @@ def register(app: typer.Typer) -> None:
                                                                   "(SMPLX_NEUTRAL.npz): use SMPL-X instead of Anny"),
         smplx_params: Path = typer.Option(None, "--smplx-params", help="import SMPL-X parameters (Multi-HMR / "
                                                                         "Open3DHOI .npz/.json/.pkl): skips the fit"),
-        gaussians: Path = typer.Option(None, "--gaussians", help="import canonical Gaussians (LHM-style PLY): "
-                                                                  "skips the colouring"),
+        gaussians: Path = typer.Option(None, "--gaussians", help="import canonical Gaussians (3DGS PLY, rest pose: "
+                                                                  "SMPL-X's own frame with --smplx-dir, like LHM; "
+                                                                  "else tehor's body frame): skips the colouring"),
         body_model: str = typer.Option("auto", "--body-model", help="auto|anny|smplx (auto: smplx with --smplx-dir)"),
         n_gaussians: int = typer.Option(40_000, "--n-gaussians", help="number of human Gaussians"),
         steps: int = typer.Option(150, "--steps", help="fitting steps after the multi-start"),
