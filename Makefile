@@ -15,6 +15,7 @@ export TEHOR_CACHE_DIR := $(CURDIR)/.cache/tehor
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONDONTWRITEBYTECODE := 1
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: help install install-mediapipe test test-slow demo bench bench-render bench-hoi lint clean
 

@@ -14,6 +14,7 @@ for var, sub in {
     "TEHOR_CACHE_DIR": "tehor",
 }.items():
     os.environ.setdefault(var, str(ROOT / ".cache" / sub))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported; see tehor_cli/__init__.py
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
