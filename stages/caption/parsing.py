@@ -15,21 +15,6 @@ from dataclasses import dataclass, field
 
 from stages.core.body.vocabulary import PARTS, normalize_part
 
-# Synonyms the shared vocabulary (stages/core/body/vocabulary.py) lacks; applied to the phrase with
-# its side words kept.  Reported to the body engineer for inclusion upstream.
-EXTRA_SYNONYMS: dict[str, str] = {
-    "buttock": "hips", "backside": "hips", "rear end": "hips", "behind": "hips", "groin": "hips",
-    "crotch": "hips", "sit bones": "hips", "upper thigh": "thigh", "upper thighs": "thigh",
-    "inner thigh": "thigh", "hamstring": "thigh", "quad": "thigh", "quads": "thigh",
-    "instep": "foot", "ball of foot": "foot", "arch": "foot", "shoe": "foot", "shoes": "foot",
-    "sneaker": "foot", "boot": "foot", "boots": "foot",
-    "knuckles": "hand", "knuckle": "hand", "grip": "hand", "fingertip": "hand", "index finger": "hand",
-    "forearm": "forearm", "elbows": "forearm",
-    "head top": "head", "top of head": "head", "temple": "head", "jaw": "head", "lips": "head", "teeth": "head",
-    "collarbone": "chest", "ribs": "chest", "side": "chest", "midriff": "chest",
-    "shoulder blade": "back", "shoulder blades": "back",
-}
-
 # A side named relative to the image/viewer cannot be mapped to the person's side without knowing
 # which way they face: such phrases stay unmapped.
 _VIEWER_WORDS = re.compile(r"\b(viewer|viewers|camera|image|picture|photo|our|my|screen)\b", re.I)
@@ -155,17 +140,15 @@ def _map_phrase(phrase: str) -> list[str]:
     # the full rest, then shorter suffixes ("right hand fingers" -> "hand fingers" -> "fingers")
     for start in range(len(rest)):
         core = " ".join(rest[start:])
-        base = EXTRA_SYNONYMS.get(core, core)
         try:
-            return normalize_part(" ".join(sides + [base]))
+            return normalize_part(" ".join(sides + [core]))
         except KeyError:
             continue
     # and prefixes ("right hand fingers" -> "hand")
     for end in range(len(rest) - 1, 0, -1):
         core = " ".join(rest[:end])
-        base = EXTRA_SYNONYMS.get(core, core)
         try:
-            return normalize_part(" ".join(sides + [base]))
+            return normalize_part(" ".join(sides + [core]))
         except KeyError:
             continue
     raise KeyError(phrase)

@@ -30,6 +30,17 @@ SYNONYMS: dict[str, str] = {
     "lap": "thigh", "upper leg": "thigh", "thighs": "thigh",
     "knees": "knee", "shin": "lower leg", "calf": "lower leg", "leg": "lower leg", "ankle": "lower leg",
     "feet": "foot", "toe": "foot", "toes": "foot", "heel": "foot", "sole": "foot",
+    # phrases VLMs use in contact answers
+    "buttock": "hips", "backside": "hips", "rear end": "hips", "behind": "hips", "groin": "hips",
+    "crotch": "hips", "sit bones": "hips", "upper thigh": "thigh", "upper thighs": "thigh",
+    "inner thigh": "thigh", "hamstring": "thigh", "quad": "thigh", "quads": "thigh",
+    "instep": "foot", "ball of foot": "foot", "arch": "foot", "shoe": "foot", "shoes": "foot",
+    "sneaker": "foot", "boot": "foot", "boots": "foot",
+    "knuckles": "hand", "knuckle": "hand", "grip": "hand", "fingertip": "hand", "index finger": "hand",
+    "elbows": "forearm",
+    "head top": "head", "top of head": "head", "temple": "head", "jaw": "head", "lips": "head", "teeth": "head",
+    "collarbone": "chest", "ribs": "chest", "side": "chest", "midriff": "chest",
+    "shoulder blade": "back", "shoulder blades": "back",
     "shoulders": "shoulder", "hands": "hand", "forearms": "forearm", "arms": "upper arm", "legs": "lower leg",
 }
 BASES = set(CENTRAL) | set(SIDED)
@@ -80,23 +91,6 @@ def normalize_part(text: str) -> list[str]:
     if side and not both:
         return [f"{side} {base}"]
     return [f"left {base}", f"right {base}"]
-
-
-def parse_contact_list(text: str) -> tuple[list[str], list[str]]:
-    """Split a comma/'and'-separated contact answer into (vocabulary parts, unmapped phrases)."""
-    t = text.strip()
-    t = re.sub(r"^\s*output\s*:\s*", "", t, flags=re.I)
-    pieces = [p for p in re.split(r",|;|\band\b|\n|/|\+", t) if p.strip()]
-    parts: list[str] = []
-    unmapped: list[str] = []
-    for piece in pieces:
-        try:
-            for name in normalize_part(piece):
-                if name not in parts:
-                    parts.append(name)
-        except KeyError:
-            unmapped.append(piece.strip())
-    return parts, unmapped
 
 
 def mirror(part: str) -> str:
