@@ -63,6 +63,10 @@ def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
     return gt_files(gt_dir)
 
 
+# The demo's budget (< 5 min on a 2-core CPU): a single-start body fit and 80 optimize steps, as in
+# bench/hoi.py's published run; --steps overrides the optimize steps.
+DEMO_DEFAULTS = {"init-human": {"starts": 1, "steps": 100}, "optimize": {"steps": 80}}
+
 # A cheaper setting of every stage for smoke runs (the end-to-end test, `tehor demo --quick`).
 QUICK = {
     "init-human": {"starts": 1, "global_steps": 10, "probe_steps": 5, "steps": 20, "silhouette_steps": 5,
@@ -144,7 +148,7 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Option(Path("demo_out"), "--out", help="folder for the scene and the workspace"),
         seed: int = typer.Option(0, "--seed", help="scene seed"),
         size: int = typer.Option(512, "--size", help="image size (pixels, square)"),
-        steps: int = typer.Option(None, "--steps", help="optimize steps (default: the stage's default)"),
+        steps: int = typer.Option(None, "--steps", help="optimize steps (default 80, the demo's time budget)"),
         quick: bool = typer.Option(False, "--quick", help="cheap settings of every stage (a smoke run, not a result)"),
         list_scenarios: bool = typer.Option(False, "--list", help="list the scenarios and exit"),
         force: bool = typer.Option(False, "--force", help="regenerate the scene and rerun every stage"),
@@ -181,9 +185,7 @@ def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, 
         t = time.perf_counter()
         write_scene(generate_scene(scenario, seed=seed, size=size), scene_dir)
         info(f"  scene written to {scene_dir} in {time.perf_counter() - t:.1f} s")
-    extra = None
-    if quick:
-        extra = {k: dict(v) for k, v in QUICK.items()}
-        if steps:
-            extra["optimize"]["steps"] = steps
+    extra = {k: dict(v) for k, v in (QUICK if quick else DEMO_DEFAULTS).items()}
+    if steps:
+        extra["optimize"]["steps"] = steps
     return run_pipeline_on_scene(scene_dir, Path(out_dir) / "ws", optimize_steps=steps, force=force, extra=extra)
