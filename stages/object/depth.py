@@ -13,11 +13,17 @@ import numpy as np
 
 @dataclass
 class HumanDepth:
-    """The posed human in the camera frame: vertices (V, 3), faces (F, 3), and the contact-part vertex ids."""
+    """The posed human in the camera frame: vertices (V, 3), faces (F, 3), and the contact-part vertex ids.
+
+    root (3,): the pelvis joint; down (3,): the body's unit "down" axis in the camera frame (the
+    body frame's +y turned by the global orientation) -- both None when unknown.
+    """
 
     vertices: np.ndarray
     faces: np.ndarray
     contact_vertices: np.ndarray  # (C,) int; empty when the caption names no (known) part
+    root: np.ndarray | None = None
+    down: np.ndarray | None = None
 
     def contact_depth(self) -> float | None:
         """Mean camera z of the contacting parts' vertices (None without contact)."""
@@ -50,7 +56,12 @@ def load_human(body_path: Path, contact_parts: list[str]) -> HumanDepth:
             ids.extend(int(i) for i in body.part_vertices(part).tolist())
         except (KeyError, ValueError):
             continue
-    return HumanDepth(verts, faces, np.unique(np.asarray(ids, np.int64)))
+    from stages.object.pose import axis_angle_to_matrix
+
+    root = out.joints[body.joint_index("pelvis")].detach().cpu().numpy().astype(np.float64)
+    orient = params.global_orient.detach().cpu().numpy().astype(np.float64).reshape(3)
+    down = axis_angle_to_matrix(orient) @ np.array([0.0, 1.0, 0.0])
+    return HumanDepth(verts, faces, np.unique(np.asarray(ids, np.int64)), root=root, down=down)
 
 
 @dataclass

@@ -28,7 +28,7 @@ KIND_BY_WORD: dict[str, str] = {
 
 # object word -> typical bounding-box diagonal in metres (the pose init's metric size prior)
 SIZE_BY_WORD_M: dict[str, float] = {
-    "ball": 0.25, "football": 0.3, "basketball": 0.4, "soccer ball": 0.38, "volleyball": 0.36, "baseball": 0.13,
+    "ball": 0.35, "football": 0.3, "basketball": 0.4, "soccer ball": 0.38, "volleyball": 0.36, "baseball": 0.13,
     "balloon": 0.5, "orange": 0.13, "apple": 0.13, "globe": 0.5, "melon": 0.35, "watermelon": 0.45,
     "bottle": 0.28, "cup": 0.14, "can": 0.14, "mug": 0.14, "glass": 0.16, "vase": 0.4, "bucket": 0.4, "jar": 0.22,
     "barrel": 1.1, "candle": 0.2, "thermos": 0.32, "flask": 0.25, "pot": 0.35, "bin": 0.8, "trash can": 0.9,
@@ -40,6 +40,12 @@ SIZE_BY_WORD_M: dict[str, float] = {
     "cell phone": 0.16, "crate": 0.7, "case": 0.5, "bicycle": 1.9, "bike": 1.9, "motorcycle": 2.3,
 }
 DEFAULT_SIZE_M = 0.6
+
+# categories that stand on the floor (init-object puts them on it when nothing touches them)
+FLOOR_STANDING: frozenset[str] = frozenset([
+    "chair", "table", "desk", "bench", "stool", "sofa", "couch", "bed", "cabinet", "drawer", "bin", "trash can",
+    "bicycle", "bike", "motorcycle", "tv stand", "shelf", "bookshelf", "wardrobe", "fridge", "refrigerator",
+])
 
 
 def _normalize_word(word: str | None) -> str:
@@ -63,6 +69,11 @@ def _lookup(word: str | None, table: dict):
 def kind_for_object(word: str | None) -> str:
     """``--primitive auto``: the primitive kind for an object word (ball -> sphere, bottle -> cylinder, else box)."""
     return _lookup(word, KIND_BY_WORD) or "box"
+
+
+def is_floor_standing(word: str | None) -> bool:
+    """Whether an object word names furniture-like things that stand on the floor (chair, table, ...)."""
+    return _lookup(word, dict.fromkeys(FLOOR_STANDING, True)) is not None
 
 
 def size_for_object(word: str | None) -> float:

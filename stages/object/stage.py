@@ -88,16 +88,18 @@ def _validate(p: ObjectParams) -> None:
                                      hint="download the model (save_pretrained layout) to a local folder and pass it")
 
 
-def _caption(ctx: StageContext) -> tuple[str | None, list[str]]:
+def _caption(ctx: StageContext) -> tuple[str | None, list[str], str | None]:
+    """(object word, contact parts, holistic description) from caption.json (None / [] when absent)."""
     if not ctx.has("caption.json"):
-        return None, []
+        return None, [], None
     cap = ctx.read_json("caption.json")
     obj = cap.get("object") if isinstance(cap, dict) else None
+    holistic = cap.get("holistic") if isinstance(cap, dict) else None
     contact = cap.get("contact", []) if isinstance(cap, dict) else []
     if isinstance(contact, str):
         contact = [c.strip() for c in contact.split(",")]
     contact = [c for c in contact if c and c.lower() != "none"]
-    return obj, contact
+    return obj, contact, holistic if isinstance(holistic, str) else None
 
 
 # ---- mask -----------------------------------------------------------------------------------
@@ -198,7 +200,7 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     if (cam.width, cam.height) != (w, h):
         cam = cam.scaled(w, h)
     K = cam.K.double().numpy()
-    object_word, contact = _caption(ctx)
+    object_word, contact, holistic = _caption(ctx)
     human = ctx.read_mask("masks/human.png") if ctx.has("masks/human.png") else None
     if human is not None and human.shape != (h, w):
         raise UsageError(f"init-object: masks/human.png is {human.shape[1]}x{human.shape[0]}, input.png {w}x{h}; rerun init-human")
@@ -236,11 +238,17 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
         info["depth_model"] = depth_info
         if depth_info.get("applied"):
             depth_source = "depth model"
-    if depth_source == "size prior" and human_depth is not None and human_depth.contact_depth() is not None:
-        zc = human_depth.contact_depth()
-        t, s = _similarity_about_camera(t, s, zc / t[2])
-        depth_source = "human contact"
-        info["contact_depth_m"] = round(zc, 4)
+    if depth_source == "size prior" and human_depth is not None:
+        from stages.object.depth_cues import choose_depth, mentions_floor
+        from stages.object.primitives import is_floor_standing
+
+        if human_depth.contact_depth() is not None:
+            info["contact_depth_m"] = round(human_depth.contact_depth(), 4)
+        on_floor = mentions_floor(holistic) or is_floor_standing(object_word)
+        choice = choose_depth(s * sv @ R.T + t, sf, K, mask, human, human_depth, float(t[2]), on_floor=on_floor)
+        t, s = _similarity_about_camera(t, s, choice.k)
+        depth_source = choice.source
+        info["depth_cues"] = choice.info | {"on_floor": on_floor}
     info["depth_source"] = depth_source
 
     # ---- refinement through the Gaussian renderer (mask IoU), on a small Gaussian set of the search mesh
@@ -347,7 +355,7 @@ def preview_image(image, canon, R, t, s, K, mask) -> np.ndarray:
 
 STAGE = Stage(
     name="init-object",
-    version="2",
+    version="3",
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json", "masks/human.png", "human/body.npz"),
     outputs=(MASK_OUT, GAUSSIANS_OUT, POSE_OUT, PREVIEW_OUT),

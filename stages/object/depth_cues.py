@@ -1,0 +1,145 @@
+"""Weight-free depth cues: where along its viewing rays the object sits, judged against the fitted human.
+
+The rotation search fixes the object's image footprint; what is left is one scale ``k`` about the
+camera centre (``t -> k t``, ``s -> k s`` leaves the image unchanged).  Candidates for ``k``:
+
+- **human contact**: the object centre at the mean depth of the caption's contact parts;
+- **mirrored contact**: that depth mirrored about the pelvis.  A 2D keypoint fit cannot tell a limb
+  reaching toward the camera from one reaching away (both project alike), so a flipped arm or leg
+  puts the contact parts on the wrong side of the body and the object with them;
+- the **size prior** (category table) when nothing else is known.
+
+Evidence and constraints:
+
+- **occlusion**: where the object mask covers the fitted body's silhouette the object is in front of
+  the body; where the human mask covers the object's silhouette it is behind.  Among the contact
+  candidates the one with clearly fewer violations wins (the plain contact depth on ties);
+- **floor**: the plane through the human's lowest vertex, normal to the body's down axis.  The object
+  cannot sink below it (``k`` is clamped), and an object said to lie on the floor ("floor"/"ground"
+  in the caption, or a floor-standing category such as a chair) with no contact is put on it.
+
+Arrays: object vertices (V, 3) in the camera frame at the start pose, faces (F, 3), K (3, 3),
+masks (H, W) bool, depth maps (H, W) float with inf where empty.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+OCCLUSION_SIZE = 128  # longest side (pixels) of the maps the occlusion test renders
+OCCLUSION_MARGIN_M = 0.03  # depth differences below this are no evidence either way
+OCCLUSION_GAIN = 0.05  # the mirrored depth must lower the violation fraction by at least this much
+FLOOR_TEXT = re.compile(r"\b(floor|ground)\b", re.IGNORECASE)
+
+
+@dataclass
+class DepthChoice:
+    """k: scale about the camera to apply to (t, s); source: the cue that set it; info: the evidence."""
+
+    k: float
+    source: str
+    info: dict = field(default_factory=dict)
+
+
+def floor_plane(vertices: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, float]:
+    """(unit down axis n (3,), offset d): the floor is ``{x : n . x = d}`` through the lowest vertex (V, 3)."""
+    n = np.asarray(down, np.float64)
+    n = n / max(np.linalg.norm(n), 1e-12)
+    return n, float((np.asarray(vertices, np.float64) @ n).max())
+
+
+def floor_scale(points: np.ndarray, n: np.ndarray, d: float) -> float | None:
+    """Scale k about the camera putting the lowest of ``points`` (N, 3) on the floor; None if it never gets there.
+
+    The camera centre is the origin, so scaled points ``k p`` reach the floor ``n . x = d`` when
+    ``k max(n . p) = d``; an object whose bottom is not below the camera (``max(n . p) <= 0``), or a
+    camera below the floor (``d <= 0``), has no such k.
+    """
+    low = float((np.asarray(points, np.float64) @ n).max())
+    if low <= 1e-6 or d <= 1e-6:
+        return None
+    return d / low
+
+
+def occlusion_violation(obj_depth: np.ndarray, human_depth: np.ndarray, obj_mask: np.ndarray,
+                        human_mask: np.ndarray, margin: float = OCCLUSION_MARGIN_M) -> float:
+    """Fraction of the object's rendered pixels whose depth order contradicts the masks (0 = consistent).
+
+    Violations: object pixels of the mask behind the body (the body would hide them), and human
+    pixels (not object) where the rendered object is in front of the body (it would hide the human).
+    """
+    both = np.isfinite(obj_depth) & np.isfinite(human_depth)
+    hidden_yet_seen = both & obj_mask & (human_depth < obj_depth - margin)
+    covering_yet_unseen = both & human_mask & ~obj_mask & (obj_depth < human_depth - margin)
+    n = max(int(np.isfinite(obj_depth).sum()), 1)
+    return float(hidden_yet_seen.sum() + covering_yet_unseen.sum()) / n
+
+
+def _small_view(K: np.ndarray, width: int, height: int, size: int = OCCLUSION_SIZE):
+    """(K (3, 3), w, h) of the image shrunk so its longest side is at most ``size``."""
+    f = min(1.0, size / max(width, height))
+    Ks = np.array(K, np.float64).copy()
+    Ks[:2] *= f
+    return Ks, max(int(round(width * f)), 1), max(int(round(height * f)), 1)
+
+
+def _resize_mask(mask: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    if mask.shape == (h, w):
+        return mask
+    return cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
+
+
+def mentions_floor(text: str | None) -> bool:
+    """Whether a caption places the object on the floor / ground."""
+    return bool(text) and FLOOR_TEXT.search(text) is not None
+
+
+def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, obj_mask: np.ndarray,
+                 human_mask: np.ndarray | None, human, centre_z: float, *, on_floor: bool = False) -> DepthChoice:
+    """The object's depth scale k from the human (``stages.object.depth.HumanDepth`` or None).
+
+    obj_verts (V, 3): the object in the camera frame at the size-prior pose (k = 1 keeps it);
+    centre_z: that pose's centre depth (t_z); on_floor: the caption or category puts it on the floor.
+    """
+    from stages.object.raster import render_mesh
+
+    if human is None:
+        return DepthChoice(1.0, "size prior")
+    info: dict = {}
+    zc = human.contact_depth()
+    cands: list[tuple[str, float]] = []
+    if zc is not None:
+        cands.append(("human contact", zc / centre_z))
+        if human.root is not None:
+            zm = 2.0 * float(human.root[2]) - zc
+            if zm > 0.1:
+                cands.append(("mirrored contact", zm / centre_z))
+    k, source = (cands[0][1], cands[0][0]) if cands else (1.0, "size prior")
+    h, w = obj_mask.shape
+    if len(cands) > 1 and human_mask is not None:
+        Ks, sw, sh = _small_view(K, w, h)
+        hd = render_mesh(human.vertices, human.faces, Ks, sw, sh).depth
+        om, hm = _resize_mask(obj_mask, sw, sh), _resize_mask(human_mask, sw, sh)
+        scores = {}
+        for name, kk in cands:
+            od = render_mesh(kk * obj_verts, obj_faces, Ks, sw, sh).depth
+            scores[name] = occlusion_violation(od, hd, om, hm)
+        info["occlusion_violation"] = {n: round(v, 4) for n, v in scores.items()}
+        if scores["mirrored contact"] < scores["human contact"] - OCCLUSION_GAIN:
+            k, source = dict(cands)["mirrored contact"], "mirrored contact"
+    if human.down is not None:
+        n, d = floor_plane(human.vertices, human.down)
+        kf = floor_scale(obj_verts, n, d)
+        if kf is not None:
+            info["floor_scale"] = round(kf, 4)
+            if on_floor and zc is None:
+                k, source = kf, "floor"
+            elif k > kf:
+                k, source = kf, f"{source} + floor"
+    info["depth_m"] = round(k * centre_z, 4)
+    return DepthChoice(float(k), source, info)
