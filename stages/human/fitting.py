@@ -34,6 +34,29 @@ PRIOR_WEIGHT = {"spine1": 4.0, "spine2": 4.0, "spine3": 4.0, "neck": 3.0, "head"
 #  about n = limb x back; knees bend backward = positive angle)
 HINGES = (("left_elbow", "left_wrist", -1.0), ("right_elbow", "right_wrist", -1.0),
           ("left_knee", "left_ankle", 1.0), ("right_knee", "right_ankle", 1.0))
+# Canonical pose families the multi-start begins from (per-joint axis-angle, body-frame axes at rest): a
+# standing start cannot reach a seated or raised-leg pose, because a limb moving in depth barely changes
+# its 2D projection at first order (the fit shortens it by other means and stays there).
+POSE_FAMILIES: dict[str, dict[str, tuple[float, float, float]]] = {
+    "standing": {},
+    "sitting": {"left_hip": (-1.45, 0.0, 0.0), "right_hip": (-1.45, 0.0, 0.0),
+                "left_knee": (1.45, 0.0, 0.0), "right_knee": (1.45, 0.0, 0.0)},
+    "right_leg_raised": {"right_hip": (-1.0, 0.0, 0.0), "right_knee": (0.9, 0.0, 0.0)},
+    "left_leg_raised": {"left_hip": (-1.0, 0.0, 0.0), "left_knee": (0.9, 0.0, 0.0)},
+    "arms_forward": {"left_shoulder": (-0.9, 0.0, 0.0), "right_shoulder": (-0.9, 0.0, 0.0)},
+    # elbows flexed ~50 deg more about their hinge axes (forearms forward, hands in front of the body)
+    "forearms_forward": {"left_elbow": (-0.64, 0.63, 0.0), "right_elbow": (-0.64, -0.63, 0.0)},
+}
+# caption words that put a family first (the others still compete on the fit energy)
+FAMILY_WORDS = {"sitting": ("sit", "seated", "seat", "chair", "sofa", "couch", "bench", "stool"),
+                "right_leg_raised": ("right foot", "right leg", "right knee", "feet", "kick", "step on", "stepping"),
+                "left_leg_raised": ("left foot", "left leg", "left knee", "feet", "kick", "step on", "stepping"),
+                "arms_forward": ("reach", "catch", "point", "push"), "forearms_forward": ("hold", "carry", "hand")}
+# joint-limit hinge: a thigh / upper arm may not swing further back than this (body-frame z of its unit
+# direction; the person faces -z).  Without it, "thigh back" and "thigh forward" explain the same 2D knee.
+BACKWARD_LIMIT = {("left_hip", "left_knee"): 0.35, ("right_hip", "right_knee"): 0.35,
+                  ("left_shoulder", "left_elbow"): 0.6, ("right_shoulder", "right_elbow"): 0.6,
+                  ("left_elbow", "left_wrist"): 0.4, ("right_elbow", "right_wrist"): 0.4}
 TORSO = [COCO17.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
 FACE = [COCO17.index(n) for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
 
@@ -44,6 +67,10 @@ class FitConfig:
     global_steps: int = 25  # per start: orientation + translation on torso keypoints
     probe_steps: int = 40  # per start: + pose
     yaw_starts: tuple[float, ...] = (0.0, -0.6, 0.6)  # radians, relative to the facing estimate
+    families: tuple[str, ...] = tuple(POSE_FAMILIES)  # pose families (POSE_FAMILIES) crossed with yaw_starts
+    hinted: tuple[str, ...] = ()  # families the caption suggests (families_for_caption): no margin to pay
+    family_margin: float = 0.3  # an un-hinted family other than "standing" must beat the energy by this fraction
+    limit_weight: float = 1.0  # BACKWARD_LIMIT hinge
     silhouette_steps: int = 100
     lr: float = 0.03
     lr_decay: float = 0.1  # final lr = lr * lr_decay
@@ -66,6 +93,7 @@ class FitResult:
     projected: np.ndarray  # (17, 2) fitted COCO keypoints in pixels
     losses: list[dict] = field(default_factory=list)
     reprojection_px: float = float("nan")  # confidence-weighted mean keypoint error after the fit
+    family: str = "standing"  # the pose family (POSE_FAMILIES) of the winning start
 
 
 def project(points: torch.Tensor, camera: Camera) -> torch.Tensor:
@@ -77,6 +105,22 @@ def project(points: torch.Tensor, camera: Camera) -> torch.Tensor:
 def gmof(r2: torch.Tensor, sigma: float) -> torch.Tensor:
     """Geman-McClure robust penalty of squared residuals, scaled to [0, 1): ~ r2 / sigma^2 when small."""
     return r2 / (sigma * sigma + r2)
+
+
+def families_for_caption(text: str | None, families: tuple[str, ...] = tuple(POSE_FAMILIES)) -> tuple[str, ...]:
+    """The subset of ``families`` the caption hints at (FAMILY_WORDS), e.g. "sitting on a chair" -> ("sitting",)."""
+    words = (text or "").lower()
+    return tuple(f for f in families if any(w in words for w in FAMILY_WORDS.get(f, ())))
+
+
+def family_pose(body: BodyModel, family: str) -> torch.Tensor:
+    """(J, 3) pose of a POSE_FAMILIES entry; KeyError listing the names when unknown."""
+    if family not in POSE_FAMILIES:
+        raise KeyError(f"unknown pose family {family!r}; choose from {', '.join(POSE_FAMILIES)}")
+    pose = body.default_params().pose.clone()
+    for joint, aa in POSE_FAMILIES[family].items():
+        pose[body.joint_index(joint)] = torch.tensor(aa)
+    return pose
 
 
 def standing_start(body: BodyModel, camera: Camera, kp: np.ndarray, min_conf: float = 0.1) -> BodyParams:
@@ -195,10 +239,22 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     if mask is not None and cfg.silhouette_steps > 0 and cfg.silhouette_weight > 0 and mask.any():
         sil = SilhouetteTerm(body, camera, mask, cfg.silhouette_anchors, cfg.silhouette_size)
 
-    def new_state(yaw_offset: float) -> dict[str, torch.Tensor]:
+    limit_pairs = [(body.joint_index(a), body.joint_index(b), z) for (a, b), z in BACKWARD_LIMIT.items()]
+
+    def new_state(yaw_offset: float, family: str | None = None) -> dict[str, torch.Tensor]:
         R = axis_angle_to_matrix(torch.tensor([0.0, yaw_offset, 0.0])) @ axis_angle_to_matrix(p0.global_orient)
+        pose = p0.pose if family is None or start is not None else family_pose(body, family)
         return {"go": matrix_to_axis_angle(R).requires_grad_(True), "tr": p0.transl.clone().requires_grad_(True),
-                "pose": p0.pose[fit_rows].clone().requires_grad_(True), "shape": shape_raw0.clone().requires_grad_(True)}
+                "pose": pose[fit_rows].clone().requires_grad_(True), "shape": shape_raw0.clone().requires_grad_(True)}
+
+    def limit_loss(st, out) -> torch.Tensor:
+        """Thighs / upper arms swung back past BACKWARD_LIMIT (body frame: rotate world joints back by R^T)."""
+        R = axis_angle_to_matrix(st["go"])
+        loss = torch.zeros(())
+        for a, b, zmax in limit_pairs:
+            d = R.T @ (out.joints[b] - out.joints[a])
+            loss = loss + torch.relu(d[2] / d.norm().clamp_min(1e-6) - zmax) ** 2
+        return loss
 
     def params_of(st, with_shape: bool = True) -> BodyParams:
         pose = p0.pose.clone().index_put((fit_rows,), st["pose"])
@@ -228,10 +284,11 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
                 hl = hl + ((r - along * n) ** 2).sum() + 10.0 * torch.relu(-sign * along) ** 2
             sp = ((st["shape"] - shape_raw0) ** 2).sum()
             up = ((axis_angle_to_matrix(st["go"])[:, 1] - up0) ** 2).sum()
+            lim = limit_loss(st, out)
             total = (total + cfg.pose_prior_weight * pp + cfg.hinge_weight * hl + cfg.shape_prior_weight * sp
-                     + cfg.upright_weight * up)
+                     + cfg.upright_weight * up + cfg.limit_weight * lim)
             rec.update(pose_prior=float(pp.detach()), hinge=float(hl.detach()), shape_prior=float(sp.detach()),
-                       upright=float(up.detach()))
+                       upright=float(up.detach()), limit=float(lim.detach()))
             if with_sil and sil is not None:
                 sl = sil.loss(params, out)
                 total = total + cfg.silhouette_weight * sl
@@ -257,16 +314,25 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
             if task is not None:
                 task.advance(1, loss=rec["total"])
 
-    # multi-start over the yaw (monocular keypoints leave its sign ambiguous), keep the best
+    # multi-start over pose families x yaw (monocular keypoints leave limb depth and the yaw's sign
+    # ambiguous), keep the lowest fit energy
+    families = cfg.families if start is None else cfg.families[:1]
     best, best_loss = None, float("inf")
-    for k, off in enumerate(cfg.yaw_starts):
-        st = new_state(off)
-        run(st, cfg.global_steps, ("go", "tr"), with_pose=False, phase=f"start{k}-global")
-        run(st, cfg.probe_steps, ("go", "tr", "pose"), with_pose=True, phase=f"start{k}-pose")
-        with torch.no_grad():  # the silhouette helps tell the yaw's sign apart
-            loss = float(objective(st, True, False, True)[0])
-        if loss < best_loss:
-            best, best_loss = st, loss
+    k = 0
+    for family in families or ("standing",):
+        for off in cfg.yaw_starts:
+            st = new_state(off, family)
+            run(st, cfg.global_steps, ("go", "tr"), with_pose=False, phase=f"start{k}-global")
+            run(st, cfg.probe_steps, ("go", "tr", "pose"), with_pose=True, phase=f"start{k}-pose")
+            with torch.no_grad():  # the silhouette helps tell the yaw's sign apart
+                loss = float(objective(st, True, False, True)[0])
+            if log is not None:
+                log.debug("start %d (%s, yaw %+.2f): energy %.4f", k, family, off, loss)
+            if family != "standing" and family not in cfg.hinted:
+                loss *= 1.0 + cfg.family_margin  # prefer the plain standing start unless clearly better
+            if loss < best_loss:
+                best, best_loss, best_family = st, loss, family
+            k += 1
     n_sil = min(cfg.silhouette_steps, cfg.steps) if sil is not None else 0
     run(best, cfg.steps - n_sil, ("go", "tr", "pose"), with_pose=True, phase="pose")
     run(best, n_sil, ("go", "tr", "pose", "shape"), with_pose=True, with_sil=True, phase="pose+shape+silhouette")
@@ -281,4 +347,5 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
         err = ((proj - target).norm(dim=1) * conf).sum() / conf.sum()
     if log is not None:
         log.info("body fit: %d steps, mean keypoint error %.1f px", len(losses), float(err))
-    return FitResult(params=final, projected=proj.numpy(), losses=losses, reprojection_px=float(err))
+    return FitResult(params=final, projected=proj.numpy(), losses=losses, reprojection_px=float(err),
+                     family=best_family)

@@ -36,6 +36,7 @@ class HumanParams:
     steps: int = 150
     silhouette_steps: int = 100
     starts: int = 3  # yaw multi-start (0, -0.6, +0.6 rad around the facing estimate)
+    pose_starts: str = "auto"  # pose families crossed with the yaw starts: auto (all) | standing | comma list
     global_steps: int = 25  # per start
     probe_steps: int = 40  # per start
     seed: int = 0
@@ -162,18 +163,22 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
         projected = None
         info["fit"] = "imported SMPL-X parameters"
     else:
-        from stages.human.fitting import FitConfig, fit_body
+        from stages.human.fitting import FitConfig, families_for_caption, fit_body
 
         if p.starts < 1 or p.steps < 0 or p.silhouette_steps < 0:
             raise UsageError("--starts must be >= 1 and --steps / --silhouette-steps >= 0")
         yaws = FitConfig().yaw_starts
+        families = _pose_families(p.pose_starts)
+        hint_text = _caption_text(ctx)
         cfg = FitConfig(steps=p.steps, silhouette_steps=min(p.silhouette_steps, p.steps), global_steps=p.global_steps,
-                        probe_steps=p.probe_steps, yaw_starts=tuple(yaws[i % len(yaws)] for i in range(p.starts)))
-        total = len(cfg.yaw_starts) * (cfg.global_steps + cfg.probe_steps) + cfg.steps
+                        probe_steps=p.probe_steps, yaw_starts=tuple(yaws[i % len(yaws)] for i in range(p.starts)),
+                        families=families, hinted=families_for_caption(hint_text, families))
+        total = len(cfg.families) * len(cfg.yaw_starts) * (cfg.global_steps + cfg.probe_steps) + cfg.steps
         with ctx.task("fitting the body", total=total) as task:
             fit = fit_body(body, camera, kp, mask, cfg, task=task, log=ctx.log)
         params, projected = fit.params, fit.projected
-        info.update(reprojection_px=round(fit.reprojection_px, 2), fit_steps=len(fit.losses),
+        info.update(reprojection_px=round(fit.reprojection_px, 2), fit_steps=len(fit.losses), pose_family=fit.family,
+                    caption_hints=list(cfg.hinted),
                     final_losses={k: v for k, v in fit.losses[-1].items() if k != "phase"})
     t_fit = time.perf_counter()
 
@@ -224,6 +229,35 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
     return StageResult(backend=backend, info=info)
 
 
+def _pose_families(spec: str) -> tuple[str, ...]:
+    """``--pose-starts``: "auto" = every POSE_FAMILIES entry, else a comma list of family names."""
+    from stages.human.fitting import POSE_FAMILIES
+
+    if spec.strip() == "auto":
+        return tuple(POSE_FAMILIES)
+    names = tuple(n.strip() for n in spec.split(",") if n.strip())
+    unknown = [n for n in names if n not in POSE_FAMILIES]
+    if unknown or not names:
+        raise UsageError(f"--pose-starts {spec}: choose auto or a comma list of {', '.join(POSE_FAMILIES)}")
+    return names
+
+
+def _caption_text(ctx: StageContext) -> str:
+    """caption.json's description + contact parts when caption ran (a hint for the pose families), else ""."""
+    path = ctx.ws / "caption.json"
+    if not path.is_file():
+        return ""
+    try:
+        cap = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        return ""  # the caption stage owns that file's errors; the fit only loses a hint
+    if not isinstance(cap, dict):
+        return ""
+    contact = cap.get("contact") or []
+    parts = " ".join(str(c) for c in contact) if isinstance(contact, list) else str(contact)
+    return f"{cap.get('description') or ''} {cap.get('holistic') or ''} {parts}"
+
+
 def _project_fitted(body, params, camera) -> np.ndarray:
     from stages.human.fitting import project
 
@@ -233,8 +267,9 @@ def _project_fitted(body, params, camera) -> np.ndarray:
 
 STAGE = Stage(
     name="init-human",
-    version="1",
+    version="2",
     inputs=("input.png", "camera.json"),
+    optional_inputs=("caption.json",),  # its text hints at the pose family (sitting, a raised leg, ...)
     outputs=OUTPUTS,
     params=HumanParams,
     backends=("fit", "import"),

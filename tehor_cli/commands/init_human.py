@@ -33,6 +33,9 @@ def register(app: typer.Typer) -> None:
                                                                             "and the shape (0: keypoints only)"),
         starts: int = typer.Option(3, "--starts", help="yaw multi-start count (monocular keypoints leave the turn's "
                                                        "sign ambiguous; the best start is kept)"),
+        pose_starts: str = typer.Option("auto", "--pose-starts", help="pose families tried at every yaw start: auto "
+                                        "(standing, sitting, right/left_leg_raised, arms_forward, forearms_forward; "
+                                        "caption.json's text favours matching ones) or a comma list"),
         backend: str = typer.Option("auto", "--backend", help="auto|fit|import (auto: import with --smplx-params)"),
         seed: int = typer.Option(0, "--seed", help="random seed (anchor sampling)"),
         force: bool = Force, dry_run: bool = DryRun, device: str = Device,
@@ -45,5 +48,6 @@ def register(app: typer.Typer) -> None:
         params = HumanParams(backend=backend, mask=as_path(mask), keypoints=as_path(keypoints),
                              smplx_params=as_path(smplx_params), gaussians=as_path(gaussians),
                              smplx_dir=None if d is None else str(d), body_model=body_model, n_gaussians=n_gaussians,
-                             steps=steps, silhouette_steps=silhouette_steps, starts=starts, seed=seed)
+                             steps=steps, silhouette_steps=silhouette_steps, starts=starts, pose_starts=pose_starts,
+                             seed=seed)
         run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))
