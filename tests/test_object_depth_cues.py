@@ -117,3 +117,27 @@ def test_object_on_the_floor_sits_on_the_floor(tmp_path, body):
     assert _centre_error(pose, scene_dir) < 0.1
     obj = trimesh.load(scene_dir / "gt/object_mesh.obj", force="mesh")
     assert _centre_error(pose, scene_dir) < 0.2 * float(np.linalg.norm(obj.extents))
+
+
+def test_near_relation_pulls_the_size_prior_depth_toward_the_nearest_hand():
+    """No contact, "reaching toward": depth = the geometric mean of the size-prior depth and the nearer hand's."""
+    from stages.object.depth import HumanDepth
+    from stages.object.depth_cues import choose_depth
+    from stages.object.primitives import primitive_mesh
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    hand = trimesh.creation.icosphere(1, radius=0.05)
+    left = np.asarray(hand.vertices) + [0.5, 0.0, 3.0]  # projects far from the object
+    right = np.asarray(hand.vertices) + [0.0, 0.0, 3.0]  # projects onto it
+    verts = np.concatenate([left, right])
+    faces = np.concatenate([hand.faces, hand.faces + len(left)])
+    n = len(left)
+    human = HumanDepth(verts, faces, np.zeros(0, np.int64), root=np.array([0.0, 0.0, 3.0]),
+                       near_vertices={"left hand": np.arange(n), "right hand": np.arange(n, 2 * n)})
+    box = primitive_mesh("box")
+    obj = 0.3 * np.asarray(box.vertices) + [0.0, 0.0, 2.0]
+    choice = choose_depth(obj, np.asarray(box.faces), K, np.ones((100, 100), bool), None, human, 2.0)
+    assert choice.source == "size prior + near right hand"
+    assert choice.k * 2.0 == pytest.approx(np.sqrt(2.0 * 3.0), rel=1e-3)
+    far = HumanDepth(verts, faces, np.zeros(0, np.int64))  # no relation parts: the size prior stays
+    assert choose_depth(obj, np.asarray(box.faces), K, np.ones((100, 100), bool), None, far, 2.0).k == 1.0

@@ -5,7 +5,7 @@ aligned to the human's metric depth, as in the paper (§3.2).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,20 @@ class HumanDepth:
     contact_vertices: np.ndarray  # (C,) int; empty when the caption names no (known) part
     root: np.ndarray | None = None
     down: np.ndarray | None = None
+    near_vertices: dict[str, np.ndarray] = field(default_factory=dict)  # part -> (P,) ids the object is near
+
+    def nearest_part_depth(self, K: np.ndarray, pixel: np.ndarray) -> tuple[str, float] | None:
+        """(part, mean camera z) of the ``near_vertices`` part whose image centroid is closest to ``pixel`` (2,)."""
+        best = None
+        for name, ids in self.near_vertices.items():
+            if len(ids) == 0:
+                continue
+            c = self.vertices[ids].mean(0)
+            uv = (K @ c)[:2] / max(c[2], 1e-6)
+            d = float(np.linalg.norm(uv - np.asarray(pixel, np.float64)))
+            if best is None or d < best[0]:
+                best = (d, name, float(c[2]))
+        return None if best is None else (best[1], best[2])
 
     def contact_depth(self) -> float | None:
         """Mean camera z of the contacting parts' vertices (None without contact)."""
@@ -38,8 +52,12 @@ class HumanDepth:
         return render_mesh(self.vertices, self.faces, K, width, height).depth
 
 
-def load_human(body_path: Path, contact_parts: list[str]) -> HumanDepth:
-    """Posed body vertices from a ``body.npz`` via ``stages.core.body``; raises ValueError/ImportError."""
+def load_human(body_path: Path, contact_parts: list[str], near_parts: list[str] = ()) -> HumanDepth:
+    """Posed body vertices from a ``body.npz`` via ``stages.core.body``; raises ValueError/ImportError.
+
+    contact_parts: the parts touching the object; near_parts: parts a caption relation puts the
+    object near without touching (reaching toward, catching: the hands).
+    """
     import torch
 
     from stages.core.body import BodyParams, load_body_model
@@ -61,7 +79,13 @@ def load_human(body_path: Path, contact_parts: list[str]) -> HumanDepth:
     root = out.joints[body.joint_index("pelvis")].detach().cpu().numpy().astype(np.float64)
     orient = params.global_orient.detach().cpu().numpy().astype(np.float64).reshape(3)
     down = axis_angle_to_matrix(orient) @ np.array([0.0, 1.0, 0.0])
-    return HumanDepth(verts, faces, np.unique(np.asarray(ids, np.int64)), root=root, down=down)
+    near: dict[str, np.ndarray] = {}
+    for part in near_parts:
+        try:
+            near[part] = body.part_vertices(part).cpu().numpy().astype(np.int64)
+        except (KeyError, ValueError):
+            continue
+    return HumanDepth(verts, faces, np.unique(np.asarray(ids, np.int64)), root=root, down=down, near_vertices=near)
 
 
 @dataclass

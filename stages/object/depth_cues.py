@@ -14,6 +14,10 @@ Evidence and constraints:
 - **occlusion**: where the object mask covers the fitted body's silhouette the object is in front of
   the body; where the human mask covers the object's silhouette it is behind.  Among the contact
   candidates the one with clearly fewer violations wins (the plain contact depth on ties);
+- **near relation** (no contact, not on the floor; "reaching toward", "catching" in the caption's
+  relations): the size-prior depth is pulled toward the depth of the relation's part nearest to the
+  object in the image (a product of log-normal priors: size spread ``SIZE_LOG_SIGMA``, nearness
+  ``NEAR_LOG_SIGMA``);
 - **floor**: the plane through the human's lowest vertex, normal to the body's down axis.  The object
   cannot sink below it (``k`` is clamped), and an object said to lie on the floor ("floor"/"ground"
   in the caption, or a floor-standing category such as a chair) with no contact is put on it.
@@ -33,6 +37,9 @@ OCCLUSION_SIZE = 128  # longest side (pixels) of the maps the occlusion test ren
 OCCLUSION_MARGIN_M = 0.03  # depth differences below this are no evidence either way
 OCCLUSION_GAIN = 0.05  # the mirrored depth must lower the violation fraction by at least this much
 FLOOR_TEXT = re.compile(r"\b(floor|ground)\b", re.IGNORECASE)
+NEAR_RELATIONS = ("reaching toward", "catching", "throwing")  # the object is within reach of the subject parts
+SIZE_LOG_SIGMA = 0.3  # spread of a category's true size about the table's (log metres)
+NEAR_LOG_SIGMA = 0.3  # spread of the object's depth about the near part's depth (log metres): trusted as the size prior
 
 
 @dataclass
@@ -132,6 +139,14 @@ def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, ob
         info["occlusion_violation"] = {n: round(v, 4) for n, v in scores.items()}
         if scores["mirrored contact"] < scores["human contact"] - OCCLUSION_GAIN:
             k, source = dict(cands)["mirrored contact"], "mirrored contact"
+    if zc is None and not on_floor and human.near_vertices:
+        c = obj_verts.mean(0)
+        near = human.nearest_part_depth(K, (K @ c)[:2] / max(float(c[2]), 1e-6))
+        if near is not None and near[1] > 0:
+            a, b = 1.0 / SIZE_LOG_SIGMA ** 2, 1.0 / NEAR_LOG_SIGMA ** 2
+            log_z = (a * np.log(centre_z) + b * np.log(near[1])) / (a + b)
+            k, source = float(np.exp(log_z)) / centre_z, f"size prior + near {near[0]}"
+            info["near_part"] = {"part": near[0], "depth_m": round(near[1], 4)}
     if human.down is not None:
         n, d = floor_plane(human.vertices, human.down)
         kf = floor_scale(obj_verts, n, d)

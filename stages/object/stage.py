@@ -231,7 +231,7 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     info.update({"search_iou": round(est.iou, 4), "candidates": p.rotations})
 
     # ---- metric depth: depth model aligned to the human, else the human's contact parts
-    human_depth = _load_human(ctx, contact, info)
+    human_depth = _load_human(ctx, contact, _near_parts(ctx), info)
     depth_source = "size prior"
     if backend == "depth":
         t, s, depth_info = _depth_model_alignment(ctx, p, image, K, mask, sv, sf, R, t, s, human_depth)
@@ -282,13 +282,28 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     return StageResult(backend=backend, info=info)
 
 
-def _load_human(ctx: StageContext, contact: list[str], info: dict):
+def _near_parts(ctx: StageContext) -> list[str]:
+    """Body parts a caption relation puts the object near without contact (``depth_cues.NEAR_RELATIONS``)."""
+    from stages.object.depth_cues import NEAR_RELATIONS
+
+    if not ctx.has("caption.json"):
+        return []
+    cap = ctx.read_json("caption.json")
+    rels = cap.get("relations", []) if isinstance(cap, dict) else []
+    parts: list[str] = []
+    for r in rels if isinstance(rels, list) else []:
+        if isinstance(r, dict) and r.get("relation") in NEAR_RELATIONS and not r.get("inverse"):
+            parts += [p for p in r.get("subject") or [] if isinstance(p, str) and p not in parts and p != "body"]
+    return parts
+
+
+def _load_human(ctx: StageContext, contact: list[str], near: list[str], info: dict):
     if not ctx.has("human/body.npz"):
         return None
     try:
         from stages.object.depth import load_human
 
-        return load_human(ctx.input("human/body.npz"), contact)
+        return load_human(ctx.input("human/body.npz"), contact, near)
     except (ImportError, ValueError, KeyError, OSError) as e:
         ctx.log.warning("human depth unavailable (%s); object depth from the size prior", e)
         info["human_depth_error"] = str(e)[:200]
