@@ -8,8 +8,10 @@ Mask: ``--mask FILE`` | ``--bbox`` + GrabCut (human pixels excluded) | Grounded-
 Shape: ``--mesh FILE`` | ``--command "…{image}…{out}…"`` | ``--primitive box|cylinder|sphere|auto``.
 Pose: rotation search + box-solved translation with a metric size (``--size-m`` or the category
 table), hill-climbed on silhouette IoU (+ image colours for coloured meshes), then refined
-through the Gaussian renderer; depth tied to the human's contact parts when the caption names
-contact, or to ``--depth-model`` depth aligned to the human's metric depth (backend "depth").
+through the Gaussian renderer; the depth comes from ``--depth-model`` depth aligned to the human's
+metric depth (backend "depth"), else from the fitted human (``stages.object.depth_cues``): the
+contact parts' depth (mirrored about the pelvis when the masks' occlusion order says the limb is
+flipped), a near relation's hand, and the floor under the human's feet.
 """
 
 from __future__ import annotations
