@@ -200,3 +200,21 @@ def test_weights_zero_disable_terms(tiny_ws):
     loop = _loop(ws, weights=LossWeights(rgb=0, mask=0, contact=0, collision=0))
     terms, _ = loop.losses(loop.scene.forward(), 0)
     assert all(float(v.detach()) == 0.0 for v in terms.values())
+
+
+def test_frozen_groups_cache_matches_uncached_forward_and_object_gradients(tiny_ws):
+    """lr 0 freezes a group: the cached (no-grad) human equals the live one, object-pose gradients agree."""
+    ws, _ = tiny_ws
+    live = _loop(ws)
+    frozen = _loop(ws, lr_human_pose=0.0, lr_gaussians=0.0)
+    assert frozen.scene.frozen == {"human_pose", "gaussians"}
+    grads = []
+    for loop in (live, frozen):
+        for _ in range(2):  # the second call reads the cache
+            fwd = loop.scene.forward()
+        terms, _ = loop.losses(fwd, 0)
+        loop.total(terms).backward()
+        grads.append((fwd.human.means.detach(), loop.scene.pose.t.grad.clone(), loop.scene.pose.rot6d.grad.clone()))
+    assert not frozen.scene.params.pose.requires_grad and frozen.scene.human.rgb.grad is None
+    for a, b in zip(grads[0], grads[1], strict=True):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
