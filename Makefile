@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.tehor-installed
-EXTRAS ?= dev,diffusion,text
+EXTRAS ?= dev,diffusion,text,smplx
 
 # Caches live in the project's ignored .cache/ so tests, CI and the demo reuse them.
 export ANNY_CACHE_DIR := $(CURDIR)/.cache/anny
