@@ -20,7 +20,9 @@ Evidence and constraints:
   ``NEAR_LOG_SIGMA``);
 - **floor**: the plane through the human's lowest vertex, normal to the body's down axis.  The object
   cannot sink below it (``k`` is clamped), and an object said to lie on the floor ("floor"/"ground"
-  in the caption, or a floor-standing category such as a chair) with no contact is put on it.
+  in the caption, or a floor-standing category such as a chair) with no contact is put on it.  The
+  floor needs the object's lowest point, hence its rotation: it is skipped when the silhouette fit is
+  poor (search IoU < ``FLOOR_MIN_IOU``).
 
 Arrays: object vertices (V, 3) in the camera frame at the start pose, faces (F, 3), K (3, 3),
 masks (H, W) bool, depth maps (H, W) float with inf where empty.
@@ -37,6 +39,7 @@ OCCLUSION_SIZE = 128  # longest side (pixels) of the maps the occlusion test ren
 OCCLUSION_MARGIN_M = 0.03  # depth differences below this are no evidence either way
 OCCLUSION_GAIN = 0.05  # the mirrored depth must lower the violation fraction by at least this much
 FLOOR_TEXT = re.compile(r"\b(floor|ground)\b", re.IGNORECASE)
+FLOOR_MIN_IOU = 0.8  # the floor uses the posed object's lowest point: only trusted when the silhouette fits
 NEAR_RELATIONS = ("reaching toward", "catching", "throwing")  # the object is within reach of the subject parts
 SIZE_LOG_SIGMA = 0.3  # spread of a category's true size about the table's (log metres)
 NEAR_LOG_SIGMA = 0.3  # spread of the object's depth about the near part's depth (log metres): trusted as the size prior
@@ -107,11 +110,14 @@ def mentions_floor(text: str | None) -> bool:
 
 
 def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, obj_mask: np.ndarray,
-                 human_mask: np.ndarray | None, human, centre_z: float, *, on_floor: bool = False) -> DepthChoice:
+                 human_mask: np.ndarray | None, human, centre_z: float, *, on_floor: bool = False,
+                 fit_iou: float = 1.0) -> DepthChoice:
     """The object's depth scale k from the human (``stages.object.depth.HumanDepth`` or None).
 
     obj_verts (V, 3): the object in the camera frame at the size-prior pose (k = 1 keeps it);
-    centre_z: that pose's centre depth (t_z); on_floor: the caption or category puts it on the floor.
+    centre_z: that pose's centre depth (t_z); on_floor: the caption or category puts it on the floor;
+    fit_iou: the rotation search's silhouette IoU -- below ``FLOOR_MIN_IOU`` the rotation (hence the
+    object's lowest point) is too uncertain for the floor cue, which is then skipped.
     """
     from stages.object.raster import render_mesh
 
@@ -147,7 +153,9 @@ def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, ob
             log_z = (a * np.log(centre_z) + b * np.log(near[1])) / (a + b)
             k, source = float(np.exp(log_z)) / centre_z, f"size prior + near {near[0]}"
             info["near_part"] = {"part": near[0], "depth_m": round(near[1], 4)}
-    if human.down is not None:
+    if human.down is not None and fit_iou < FLOOR_MIN_IOU:
+        info["floor_skipped"] = f"search IoU {fit_iou:.2f} < {FLOOR_MIN_IOU}"
+    elif human.down is not None:
         n, d = floor_plane(human.vertices, human.down)
         kf = floor_scale(obj_verts, n, d)
         if kf is not None:

@@ -247,7 +247,8 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
         if human_depth.contact_depth() is not None:
             info["contact_depth_m"] = round(human_depth.contact_depth(), 4)
         on_floor = mentions_floor(holistic) or is_floor_standing(object_word)
-        choice = choose_depth(s * sv @ R.T + t, sf, K, mask, human, human_depth, float(t[2]), on_floor=on_floor)
+        choice = choose_depth(s * sv @ R.T + t, sf, K, mask, human, human_depth, float(t[2]), on_floor=on_floor,
+                              fit_iou=est.iou)
         t, s = _similarity_about_camera(t, s, choice.k)
         depth_source = choice.source
         info["depth_cues"] = choice.info | {"on_floor": on_floor}
