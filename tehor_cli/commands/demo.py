@@ -63,9 +63,9 @@ def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
     return gt_files(gt_dir)
 
 
-# The demo's budget (< 5 min on a 2-core CPU): a single-start body fit and 80 optimize steps, as in
-# bench/hoi.py's published run; --steps overrides the optimize steps.
-DEMO_DEFAULTS = {"init-human": {"starts": 1, "steps": 100}, "optimize": {"steps": 80}}
+# The demo runs every stage with its defaults (paper: N = 200 optimize steps): 77 s in all at 512² on
+# this 2-core machine when it is otherwise idle (hold-right-hand); --steps overrides the optimize steps.
+DEMO_DEFAULTS: dict[str, dict[str, Any]] = {"optimize": {}}
 
 # A cheaper setting of every stage for smoke runs (the end-to-end test, `tehor demo --quick`).
 QUICK = {
@@ -148,7 +148,7 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Option(Path("demo_out"), "--out", help="folder for the scene and the workspace"),
         seed: int = typer.Option(0, "--seed", help="scene seed"),
         size: int = typer.Option(512, "--size", help="image size (pixels, square)"),
-        steps: int = typer.Option(None, "--steps", help="optimize steps (default 80, the demo's time budget)"),
+        steps: int = typer.Option(None, "--steps", help="optimize steps (default: the stage's, 200)"),
         quick: bool = typer.Option(False, "--quick", help="cheap settings of every stage (a smoke run, not a result)"),
         list_scenarios: bool = typer.Option(False, "--list", help="list the scenarios and exit"),
         force: bool = typer.Option(False, "--force", help="regenerate the scene and rerun every stage"),
