@@ -55,8 +55,15 @@ FAMILY_WORDS = {"sitting": ("sit", "seated", "seat", "chair", "sofa", "couch", "
 # joint-limit hinge: a thigh / upper arm may not swing further back than this (body-frame z of its unit
 # direction; the person faces -z).  Without it, "thigh back" and "thigh forward" explain the same 2D knee.
 BACKWARD_LIMIT = {("left_hip", "left_knee"): 0.35, ("right_hip", "right_knee"): 0.35,
-                  ("left_shoulder", "left_elbow"): 0.6, ("right_shoulder", "right_elbow"): 0.6,
-                  ("left_elbow", "left_wrist"): 0.4, ("right_elbow", "right_wrist"): 0.4}
+                  ("left_shoulder", "left_elbow"): 0.4, ("right_shoulder", "right_elbow"): 0.4,
+                  ("left_elbow", "left_wrist"): 0.3, ("right_elbow", "right_wrist"): 0.3}
+# A limb joint whose distal keypoints are all missing (occluded, dropped) copies its partner's rotation,
+# mirrored through the body's sagittal plane: (joint, partner, COCO keypoints that would constrain it).
+MIRRORED = (("left_shoulder", "right_shoulder", ("left_elbow", "left_wrist")),
+            ("right_shoulder", "left_shoulder", ("right_elbow", "right_wrist")),
+            ("left_elbow", "right_elbow", ("left_wrist",)), ("right_elbow", "left_elbow", ("right_wrist",)),
+            ("left_hip", "right_hip", ("left_knee", "left_ankle")), ("right_hip", "left_hip", ("right_knee", "right_ankle")),
+            ("left_knee", "right_knee", ("left_ankle",)), ("right_knee", "left_knee", ("right_ankle",)))
 TORSO = [COCO17.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
 FACE = [COCO17.index(n) for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
 
@@ -70,7 +77,8 @@ class FitConfig:
     families: tuple[str, ...] = tuple(POSE_FAMILIES)  # pose families (POSE_FAMILIES) crossed with yaw_starts
     hinted: tuple[str, ...] = ()  # families the caption suggests (families_for_caption): no margin to pay
     family_margin: float = 0.3  # an un-hinted family other than "standing" must beat the energy by this fraction
-    limit_weight: float = 1.0  # BACKWARD_LIMIT hinge
+    limit_weight: float = 5.0  # BACKWARD_LIMIT hinge
+    mirror_weight: float = 0.5  # MIRRORED: an unobserved limb joint towards its partner's mirrored rotation
     silhouette_steps: int = 100
     lr: float = 0.03
     lr_decay: float = 0.1  # final lr = lr * lr_decay
@@ -239,6 +247,13 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     if mask is not None and cfg.silhouette_steps > 0 and cfg.silhouette_weight > 0 and mask.any():
         sil = SilhouetteTerm(body, camera, mask, cfg.silhouette_anchors, cfg.silhouette_size)
 
+    def observed(names) -> bool:
+        return any(bool(vis[COCO17.index(n)]) for n in names)
+
+    # (row of the joint, row of its partner) in st["pose"], for joints no keypoint constrains
+    mirror_rows = [(row_of[body.joint_index(j)], row_of[body.joint_index(q)]) for j, q, kps in MIRRORED
+                   if not observed(kps) and observed(next(k for a, b, k in MIRRORED if a == q))]
+    sagittal = torch.tensor([1.0, -1.0, -1.0])  # axis-angle of a rotation mirrored through the x = 0 plane
     limit_pairs = [(body.joint_index(a), body.joint_index(b), z) for (a, b), z in BACKWARD_LIMIT.items()]
 
     def new_state(yaw_offset: float, family: str | None = None) -> dict[str, torch.Tensor]:
@@ -285,10 +300,13 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
             sp = ((st["shape"] - shape_raw0) ** 2).sum()
             up = ((axis_angle_to_matrix(st["go"])[:, 1] - up0) ** 2).sum()
             lim = limit_loss(st, out)
+            mir = torch.zeros(())
+            for r, q in mirror_rows:  # the partner is detached: the observed limb is not pulled
+                mir = mir + ((pose_sub[r] - sagittal * pose_sub[q].detach()) ** 2).sum()
             total = (total + cfg.pose_prior_weight * pp + cfg.hinge_weight * hl + cfg.shape_prior_weight * sp
-                     + cfg.upright_weight * up + cfg.limit_weight * lim)
+                     + cfg.upright_weight * up + cfg.limit_weight * lim + cfg.mirror_weight * mir)
             rec.update(pose_prior=float(pp.detach()), hinge=float(hl.detach()), shape_prior=float(sp.detach()),
-                       upright=float(up.detach()), limit=float(lim.detach()))
+                       upright=float(up.detach()), limit=float(lim.detach()), mirror=float(mir.detach()))
             if with_sil and sil is not None:
                 sl = sil.loss(params, out)
                 total = total + cfg.silhouette_weight * sl
