@@ -31,7 +31,8 @@ from stages.optimize.scene import GROUPS, Scene, SceneForward
 from stages.optimize.views import sample_view
 
 CHECKPOINT_VERSION = 1
-# Extra loss terms (tests, the relation prior): fn(loop, fwd, step) -> scalar tensor, by name.
+# Extra loss terms (tests, the relation prior): fn(loop, fwd, step) -> scalar tensor, or
+# (scalar tensor, {column: float}) whose floats are logged in the step's row (losses.csv), by name.
 ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]
 
 
@@ -44,6 +45,8 @@ class OptimConfig:
     lr_decay: float = 0.1
     weights: LossWeights = field(default_factory=LossWeights)
     tau: float = 0.10
+    tau_start: float | None = None  # coarse-to-fine contact threshold (m): see contact_tau()
+    tau_anneal: float = 0.5  # share of the steps over which τ goes from tau_start to tau
     sdf_every: int = 10
     sdf_resolution: int = 32
     collision_reduction: str = "mean"
@@ -53,6 +56,17 @@ class OptimConfig:
     render_backend: str = "auto"
     seed: int = 0
     max_rollbacks: int = 10
+
+    def contact_tau(self, step: int) -> float:
+        """Contact threshold τ at ``step``: ``tau`` (paper: 10 cm) when ``tau_start`` is None, else a
+        geometric anneal from ``tau_start`` down to ``tau`` over the first ``tau_anneal`` share of the
+        steps, then ``tau``.  A far initial object (> 10 cm from the contacting parts) gets no pull
+        from the paper's τ; the wide early τ lets the contact term bring it in first."""
+        if self.tau_start is None or self.tau_start <= self.tau or self.tau_anneal <= 0:
+            return float(self.tau)
+        n = max(1.0, self.tau_anneal * max(1, self.steps - 1))
+        f = min(1.0, step / n)
+        return float(self.tau_start * (self.tau / self.tau_start) ** f)
 
     def base_lrs(self) -> dict[str, float]:
         return {"object_pose": self.lr_object_pose, "human_pose": self.lr_human_pose, "gaussians": self.lr_gaussians}
@@ -229,7 +243,9 @@ class Optimization:
                 info["view_kind"] = 1.0 if view.kind == "upper" else 0.0
         with self.timer("losses"):
             if w.contact > 0 and bool(self.contact_mask.any()):
-                terms["contact"] = contact_loss(fwd.human.means[self.contact_mask], fwd.object.means, self.config.tau)
+                tau = self.config.contact_tau(step)
+                terms["contact"] = contact_loss(fwd.human.means[self.contact_mask], fwd.object.means, tau)
+                info["tau"] = tau
             if w.collision > 0 and self.human_sdf_builder is not None:
                 obj_pts = self.scene.object_points(fwd)
                 if self.human_sdf is None or step - self.human_sdf_step >= self.config.sdf_every:
@@ -245,7 +261,11 @@ class Optimization:
                     depth = torch.relu(-self.human_sdf.query(obj_pts))
                     terms["collision"] = depth.sum() if self.config.collision_reduction == "sum" else depth.mean()
             for name, fn in self.extra_terms.items():
-                terms[name] = fn(self, fwd, step)
+                value = fn(self, fwd, step)
+                if isinstance(value, tuple):  # (scalar, {diagnostic name: float}) -> logged columns
+                    value, diag = value
+                    info.update(diag)
+                terms[name] = value
         return terms, info
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:

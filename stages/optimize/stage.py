@@ -72,8 +72,10 @@ class OptimizeParams:
     w_contact: float = 0.01
     w_collision: float = 1.0
     w_relation: float = 1.0
-    relation: str = "off"  # on | off
+    relation: str = "auto"  # auto (on when the caption has relations) | on | off
     tau: float = 0.10
+    tau_start: float | None = 0.5  # coarse-to-fine contact τ (m), annealed to tau; None: the paper's fixed τ
+    tau_anneal: float = 0.5  # share of the steps over which τ anneals
     guidance_scale: float = 15.0
     t_min: float = 0.02
     t_max: float = 0.98
@@ -130,8 +132,11 @@ def _validate(p: OptimizeParams) -> None:
     for name in ("w_rgb", "w_mask", "w_appr", "w_contact", "w_collision", "w_relation"):
         if not getattr(p, name) >= 0:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
-    if p.relation not in ("on", "off"):
-        raise UsageError(f"optimize --relation {p.relation}: choose on or off")
+    if p.relation not in ("auto", "on", "off"):
+        raise UsageError(f"optimize --relation {p.relation}: choose auto, on or off")
+    if not p.tau > 0 or (p.tau_start is not None and not p.tau_start > 0) or not 0 <= p.tau_anneal <= 1:
+        raise UsageError(f"optimize --tau {p.tau} / --tau-start {p.tau_start} / --tau-anneal {p.tau_anneal}: "
+                         "need tau > 0, tau-start > 0 (or none), 0 <= tau-anneal <= 1")
     if p.resolution is not None and not 16 <= p.resolution <= 4096:
         raise UsageError(f"optimize --resolution {p.resolution}: choose 16..4096")
     if p.renderer not in ("auto", "cpu", "torch", "gsplat"):
@@ -243,24 +248,41 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
     targets = Targets(image=f(_resize(image, W, H)), human_mask=f(_resize(hm.astype(np.float32), W, H)),
                       object_mask=f(_resize(om.astype(np.float32), W, H)), background=f(_resize(bg, W, H)),
                       K=cam_s.K, novel_background=f(_resize(bg, novel, novel)),
-                      prompt=str(caption.get("holistic") or ""), contact_parts=[str(c) for c in contact])
+                      prompt=str(caption.get("holistic") or caption.get("description") or ""), contact_parts=[str(c) for c in contact])
     return Loaded(scene, targets, caption, cam_s, bounds)
 
 
 # ---- extra terms ------------------------------------------------------------------------------
 
 def relation_term(relations: list[dict], bounds):
+    """The L_relation extra term: returns (total, {"rel_<relation>": unweighted term}) so every
+    applied relation gets its own losses.csv column / losses.png panel."""
     from stages.core.guidance import relations as rel
 
     lo, hi = bounds
 
-    def term(loop: Optimization, fwd, step: int) -> torch.Tensor:
+    def term(loop: Optimization, fwd, step: int):
         box = rel.object_box(lo, hi, fwd.R, fwd.t, fwd.s)
         geom = rel.relation_geometry(loop.scene.body, fwd.body, box)
-        total, _ = rel.total_relation_loss(relations, geom)
-        return total
+        total, terms = rel.total_relation_loss(relations, geom)
+        return total, {f"rel_{k.replace(' ', '_')}": float(v.detach()) for k, v in terms.items()}
 
     return term
+
+
+def applied_relations(caption: dict, mode: str) -> list[dict]:
+    """The relations L_relation uses: caption.json's ``relations`` or, when it has none, those
+    parsed on the fly from ``holistic``/``description`` (rules); [] with ``--relation off``.
+    ``auto`` (the default) and ``on`` both apply them when there are any."""
+    if mode == "off":
+        return []
+    from stages.caption.relation_parser import relations_for_caption
+
+    try:
+        rels = relations_for_caption(caption)
+    except (TypeError, ValueError, KeyError) as e:
+        raise UsageError(f"caption.json: cannot read its relations ({e}); rerun `tehor caption`") from None
+    return [r for r in rels if isinstance(r, dict) and r.get("relation")]
 
 
 # ---- checkpoints ------------------------------------------------------------------------------
@@ -322,7 +344,7 @@ def write_outputs(ctx: StageContext, loop: Optimization, before_rgb: torch.Tenso
                   ck: dict) -> dict:
     from stages.core.ply import write_ply
     from stages.object.pose import save_object_pose
-    from stages.optimize.outputs import plot_losses, to_numpy_image, write_gif, write_losses_csv
+    from stages.optimize.outputs import PLOT_TERMS, plot_losses, to_numpy_image, write_gif, write_losses_csv
 
     with torch.no_grad():
         fwd = loop.scene.forward()
@@ -340,7 +362,8 @@ def write_outputs(ctx: StageContext, loop: Optimization, before_rgb: torch.Tenso
             ctx.write_image(f"optimize/renders/{name}.png", to_numpy_image(img))
         write_gif(ctx.output("optimize/turntable.gif"), [to_numpy_image(f) for f in turntable])
     write_losses_csv(ctx.output("optimize/losses.csv"), loop.history)
-    ctx.write_image("optimize/losses.png", plot_losses(loop.history))
+    rel_cols = sorted({k for row in loop.history for k in row if k.startswith("rel_")})
+    ctx.write_image("optimize/losses.png", plot_losses(loop.history, terms=PLOT_TERMS + tuple(rel_cols)))
     torch.save(ck, ctx.output("optimize/checkpoint.pt"))
     return {"object_pose": {"R": R.tolist(), "t": t.tolist(), "s": s}}
 
@@ -368,18 +391,21 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     guidance = load_guidance(backend, prompt, sd_model=p.sd_model, clip_model=p.clip_model, device=device,
                              guidance_scale=p.guidance_scale, t_range=(p.t_min, p.t_max), grad_clip=p.grad_clip)
     lrs = effective_lrs(p)
+    relations = applied_relations(loaded.caption, p.relation)
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
-                          relation=p.w_relation if p.relation == "on" else 0.0)
-    config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, sdf_every=p.sdf_every,
+                          relation=p.w_relation if relations else 0.0)
+    config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
+                         tau_anneal=p.tau_anneal, sdf_every=p.sdf_every,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}
-    relations = loaded.caption.get("relations") or []
-    if p.relation == "on" and relations:
+    if relations:
         extra["relation"] = relation_term(relations, loaded.canon_bounds)
-    elif p.relation == "on":
-        ctx.log.info("optimize: --relation on but caption.json lists no relations; L_relation is 0")
+        ctx.log.info("optimize: relation prior (--relation %s): %s", p.relation,
+                     ", ".join(f"{r['relation']}({'/'.join(r.get('subject') or [])})" for r in relations))
+    elif p.relation != "off":
+        ctx.log.info("optimize: the caption has no relations; L_relation is 0")
     loop = Optimization(loaded.scene, loaded.targets, config, guidance, extra_terms=extra, log=ctx.log)
 
     params_record = {f.name: getattr(p, f.name) for f in fields(p)}
@@ -411,7 +437,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
         def on_step(row: dict) -> None:
             done = row["step"] + 1 - (resumed_from or 0)
             it_s = done / max(1e-9, time.perf_counter() - t0)
-            fields_ = {k: row[k] for k in ("total", "rgb", "mask", "appr", "contact", "collision") if row.get(k)}
+            fields_ = {k: row[k] for k in ("total", "rgb", "mask", "appr", "contact", "collision", "relation") if row.get(k)}
             task.advance(1, **fields_, it_s=round(it_s, 2))
 
         try:
@@ -428,6 +454,9 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     if not all(math.isfinite(v) for v in last.values()):
         raise StageFailed("optimize: the last step is not finite; see optimize/losses.csv")
     info = {"steps": p.steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
+            "relations": [{k: r.get(k) for k in ("relation", "subject", "weight", "confidence", "inverse")}
+                          for r in relations],
+            "contact_tau": {"start": p.tau_start, "final": p.tau, "anneal": p.tau_anneal},
             "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
             "final": {k: round(v, 6) for k, v in last.items() if k in ("total", "rgb", "mask", "appr", "contact",
                                                                         "collision", "relation")},

@@ -1,0 +1,120 @@
+"""The relation prior's default (auto: on when the caption has relations, parsed on the fly when
+caption.json lists none), its logging (info.json, per-relation losses.csv columns, losses.png) and
+the coarse-to-fine contact τ schedule."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import pytest
+
+from stages.base import StageContext, UsageError
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def base_ws(tmp_path_factory):
+    from stages.optimize.fixture import make_hoi_workspace
+
+    ws = tmp_path_factory.mktemp("hoi_rel") / "ws"
+    make_hoi_workspace(ws, size=SIZE, n_human=600, n_object=150)
+    return ws
+
+
+@pytest.fixture
+def ws(base_ws, tmp_path):
+    dst = tmp_path / "ws"
+    shutil.copytree(base_ws, dst)
+    return dst
+
+
+def _run(ws, tmp_path, **kw):
+    from stages.optimize.stage import STAGE, OptimizeParams
+
+    out = tmp_path / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    params = OptimizeParams(**{**dict(steps=2, resolution=SIZE, turntable_frames=2, checkpoint_every=0,
+                                      sdf_every=2, backend="none"), **kw})
+    res = STAGE.run(StageContext(ws=ws, out=out, stage="optimize"), params)
+    with open(out / "optimize/losses.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    return res, rows
+
+
+def _caption(ws, **changes):
+    cap = json.loads((ws / "caption.json").read_text())
+    cap.update(changes)
+    (ws / "caption.json").write_text(json.dumps(cap))
+    return cap
+
+
+def test_relation_default_is_auto_and_parses_relations_on_the_fly(ws, tmp_path):
+    from stages.optimize.stage import OptimizeParams
+
+    assert OptimizeParams().relation == "auto"
+    cap = json.loads((ws / "caption.json").read_text())
+    assert "relations" not in cap and "holding" in cap["holistic"]
+    res, rows = _run(ws, tmp_path)
+    applied = [r["relation"] for r in res.info["relations"]]
+    assert applied == ["holding"]
+    assert "rel_holding" in rows[0] and "relation" in rows[0]
+    # the logged total relation term is the weighted sum of the per-relation columns
+    for row in rows:
+        assert float(row["relation"]) == pytest.approx(float(row["rel_holding"]), rel=1e-4, abs=1e-9)
+    info = json.loads((tmp_path / "out/optimize/info.json").read_text())
+    assert [r["relation"] for r in info["relations"]] == ["holding"]
+
+
+def test_relation_prior_moves_a_far_object_toward_the_hand(ws, tmp_path):
+    """Object 40 cm off: with the prior on the holding term is > 0 and shrinks."""
+    from stages.object.pose import load_object_pose, save_object_pose
+
+    R, t, s = load_object_pose(ws / "object/pose.json")
+    t = t.copy()
+    t[0] -= 0.4
+    save_object_pose(ws / "object/pose.json", R, t, s, source="test")
+    _, rows = _run(ws, tmp_path, steps=4, w_rgb=0, w_mask=0, w_contact=0, w_collision=0, lr_gaussians=0,
+                   lr_human_pose=0)
+    first, last = float(rows[0]["rel_holding"]), float(rows[-1]["rel_holding"])
+    assert first > 0 and last < first
+
+
+def test_relation_off_and_captions_without_relations(ws, tmp_path):
+    res, rows = _run(ws, tmp_path, relation="off")
+    assert res.info["relations"] == [] and all(float(r["relation"]) == 0 for r in rows)
+    assert not any(k.startswith("rel_") for k in rows[0])
+    _caption(ws, relations=[])  # the caption stage found none: nothing is parsed again
+    res, rows = _run(ws, tmp_path)
+    assert res.info["relations"] == [] and all(float(r["relation"]) == 0 for r in rows)
+
+
+def test_description_only_caption_is_parsed(ws, tmp_path):
+    cap = json.loads((ws / "caption.json").read_text())
+    cap["description"] = cap.pop("holistic")
+    (ws / "caption.json").write_text(json.dumps(cap))
+    res, _ = _run(ws, tmp_path)
+    assert [r["relation"] for r in res.info["relations"]] == ["holding"]
+
+
+def test_bad_relation_and_tau_options_are_usage_errors(ws, tmp_path):
+    with pytest.raises(UsageError, match="--relation"):
+        _run(ws, tmp_path, relation="maybe")
+    with pytest.raises(UsageError, match="tau"):
+        _run(ws, tmp_path, tau_start=-1.0)
+
+
+def test_contact_tau_schedule():
+    from stages.optimize.loop import OptimConfig
+
+    paper = OptimConfig(steps=100, tau=0.1, tau_start=None)
+    assert {paper.contact_tau(i) for i in range(100)} == {0.1}
+    c = OptimConfig(steps=101, tau=0.1, tau_start=0.4, tau_anneal=0.5)
+    taus = [c.contact_tau(i) for i in range(101)]
+    assert taus[0] == pytest.approx(0.4) and taus[50] == pytest.approx(0.1) and taus[-1] == pytest.approx(0.1)
+    assert taus[25] == pytest.approx(0.2)  # geometric: half-way in the anneal is the geometric mean
+    assert all(a >= b for a, b in zip(taus[:-1], taus[1:], strict=True))
+    assert OptimConfig(steps=10, tau=0.1, tau_start=0.05).contact_tau(0) == pytest.approx(0.1)
