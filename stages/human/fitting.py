@@ -59,7 +59,9 @@ BACKWARD_LIMIT = {("left_hip", "left_knee"): 0.35, ("right_hip", "right_knee"): 
                   ("left_elbow", "left_wrist"): 0.3, ("right_elbow", "right_wrist"): 0.3}
 # A limb joint whose distal keypoints are all missing (occluded, dropped) copies its partner's rotation,
 # mirrored through the body's sagittal plane: (joint, partner, COCO keypoints that would constrain it).
-MIRRORED = (("left_shoulder", "right_shoulder", ("left_elbow", "left_wrist")),
+MIRRORED = (("left_collar", "right_collar", ("left_elbow", "left_wrist")),
+            ("right_collar", "left_collar", ("right_elbow", "right_wrist")),
+            ("left_shoulder", "right_shoulder", ("left_elbow", "left_wrist")),
             ("right_shoulder", "left_shoulder", ("right_elbow", "right_wrist")),
             ("left_elbow", "right_elbow", ("left_wrist",)), ("right_elbow", "left_elbow", ("right_wrist",)),
             ("left_hip", "right_hip", ("left_knee", "left_ankle")), ("right_hip", "left_hip", ("right_knee", "right_ankle")),
