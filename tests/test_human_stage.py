@@ -151,3 +151,19 @@ def test_import_gaussians_skips_colouring(tmp_path, person, anny_body):
     assert torch.allclose(hg.rgb, src.rgb, atol=1e-5)  # colours kept, not re-sampled from the image
     manifest = json.loads((ws / "manifest.json").read_text())
     assert "imported 800" in json.dumps(manifest)
+
+
+def test_caption_hints_the_pose_family_and_bad_families_are_usage_errors(tmp_path, person):
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    ws, files = _workspace(tmp_path, person)
+    (ws / "caption.json").write_text(json.dumps({"object": "chair", "description": "A person is sitting on a chair.",
+                                                 "contact": ["hips"]}))
+    run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], mask=files["mask"],
+                                     pose_starts="standing,sitting", **TINY))
+    manifest = json.dumps(json.loads((ws / "manifest.json").read_text()))
+    assert '"caption_hints": ["sitting"]' in manifest
+    assert '"pose_family": "' in manifest
+    with pytest.raises(UsageError, match="pose-starts"):
+        run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], pose_starts="standing,flying", **TINY))
