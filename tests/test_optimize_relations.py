@@ -118,3 +118,25 @@ def test_contact_tau_schedule():
     assert taus[25] == pytest.approx(0.2)  # geometric: half-way in the anneal is the geometric mean
     assert all(a >= b for a, b in zip(taus[:-1], taus[1:], strict=True))
     assert OptimConfig(steps=10, tau=0.1, tau_start=0.05).contact_tau(0) == pytest.approx(0.1)
+
+
+def test_contact_dependent_relation_weight_and_object_lr():
+    from stages.optimize.stage import PAPER_LRS, OptimizeParams, effective_lrs, relation_weight
+
+    p = OptimizeParams()
+    rels = [{"relation": "next to"}]
+    assert relation_weight(p, rels, contact=False) == p.w_relation
+    assert relation_weight(p, rels, contact=True) == p.w_relation_contact
+    assert relation_weight(p, [], contact=False) == 0.0
+    assert effective_lrs(p, contact=True)["lr_object_pose"] == p.lr_object_pose
+    assert effective_lrs(p, contact=False)["lr_object_pose"] == p.lr_object_pose_noncontact
+    assert effective_lrs(OptimizeParams(lr_object_pose_noncontact=None), contact=False)["lr_object_pose"] == p.lr_object_pose
+    assert effective_lrs(OptimizeParams(paper_lrs=True), contact=False) == PAPER_LRS
+
+
+def test_noncontact_caption_uses_its_weight_and_lr(ws, tmp_path):
+    _caption(ws, contact=[], holistic="A person standing next to a wooden block.")
+    res, rows = _run(ws, tmp_path)
+    assert [r["relation"] for r in res.info["relations"]] == ["next to"]
+    assert res.info["relation_weight"] == 1.0 and res.info["learning_rates"]["lr_object_pose"] == 5e-2
+    assert float(rows[0]["lr_object_pose"]) == pytest.approx(5e-2)

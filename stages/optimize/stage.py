@@ -72,9 +72,19 @@ class OptimizeParams:
     w_contact: float = 0.01
     w_collision: float = 1.0
     w_relation: float = 1.0
+    # L_relation weight when the caption names contact parts: there L_contact (the paper's term) already
+    # ties the object to the body, and a mis-fitted body makes the relation drag the object off the
+    # image evidence (synthetic sit-on, 40 steps: object CD 3.3 -> 21.7 cm at weight 1).  See departures.md.
+    w_relation_contact: float = 0.1
+    # object pose lr when the caption names no contact parts (None: lr_object_pose).  The relation prior
+    # is then the only link to the body and must move the object by decimetres to metres; 5e-2 halved the
+    # non-contact object CD, but on contact scenes it let sit-on's chair slide 42 cm (so they keep 1e-2).
+    lr_object_pose_noncontact: float | None = 5e-2
     relation: str = "auto"  # auto (on when the caption has relations) | on | off
     tau: float = 0.10
-    tau_start: float | None = 0.5  # coarse-to-fine contact τ (m), annealed to tau; None: the paper's fixed τ
+    # coarse-to-fine contact τ (m), annealed to tau; None: the paper's fixed τ.  Off by default: on the
+    # synthetic scenes (40 steps, 128²) 0.5 m gave no measurable gain (see docs/departures.md).
+    tau_start: float | None = None
     tau_anneal: float = 0.5  # share of the steps over which τ anneals
     guidance_scale: float = 15.0
     t_min: float = 0.02
@@ -129,7 +139,9 @@ def _validate(p: OptimizeParams) -> None:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: must be >= 0")
     if not 0 < p.lr_decay <= 1:
         raise UsageError(f"optimize --lr-decay {p.lr_decay}: must be in (0, 1]")
-    for name in ("w_rgb", "w_mask", "w_appr", "w_contact", "w_collision", "w_relation"):
+    if p.lr_object_pose_noncontact is not None and not p.lr_object_pose_noncontact >= 0:
+        raise UsageError(f"optimize --lr-object-pose-noncontact {p.lr_object_pose_noncontact}: must be >= 0")
+    for name in ("w_rgb", "w_mask", "w_appr", "w_contact", "w_collision", "w_relation", "w_relation_contact"):
         if not getattr(p, name) >= 0:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
     if p.relation not in ("auto", "on", "off"):
@@ -149,10 +161,23 @@ def _validate(p: OptimizeParams) -> None:
         raise UsageError("optimize: --sdf-every >= 1, --checkpoint-every >= 0, --turntable-frames >= 2")
 
 
-def effective_lrs(p: OptimizeParams) -> dict[str, float]:
+def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
+    """The three group lrs: the paper's with ``--paper-lrs``, else the params (the object pose rate is
+    ``lr_object_pose_noncontact`` for captions without contact parts, when set)."""
     if p.paper_lrs:
         return dict(PAPER_LRS)
-    return {k: getattr(p, k) for k in PAPER_LRS}
+    lrs = {k: getattr(p, k) for k in PAPER_LRS}
+    if not contact and p.lr_object_pose_noncontact is not None:
+        lrs["lr_object_pose"] = p.lr_object_pose_noncontact
+    return lrs
+
+
+def relation_weight(p: OptimizeParams, relations: list[dict], contact: bool) -> float:
+    """Weight of L_relation: 0 without relations, ``w_relation_contact`` when the caption names contact
+    parts, else ``w_relation``."""
+    if not relations:
+        return 0.0
+    return p.w_relation_contact if contact else p.w_relation
 
 
 # ---- inputs -------------------------------------------------------------------------------
@@ -390,11 +415,12 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
     guidance = load_guidance(backend, prompt, sd_model=p.sd_model, clip_model=p.clip_model, device=device,
                              guidance_scale=p.guidance_scale, t_range=(p.t_min, p.t_max), grad_clip=p.grad_clip)
-    lrs = effective_lrs(p)
+    has_contact = bool(loaded.targets.contact_parts)
+    lrs = effective_lrs(p, contact=has_contact)
     relations = applied_relations(loaded.caption, p.relation)
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
-                          relation=p.w_relation if relations else 0.0)
+                          relation=relation_weight(p, relations, has_contact))
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
                          tau_anneal=p.tau_anneal, sdf_every=p.sdf_every,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
@@ -402,7 +428,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     extra = {}
     if relations:
         extra["relation"] = relation_term(relations, loaded.canon_bounds)
-        ctx.log.info("optimize: relation prior (--relation %s): %s", p.relation,
+        ctx.log.info("optimize: relation prior (--relation %s, weight %g): %s", p.relation, weights.relation,
                      ", ".join(f"{r['relation']}({'/'.join(r.get('subject') or [])})" for r in relations))
     elif p.relation != "off":
         ctx.log.info("optimize: the caption has no relations; L_relation is 0")
@@ -456,6 +482,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     info = {"steps": p.steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
             "relations": [{k: r.get(k) for k in ("relation", "subject", "weight", "confidence", "inverse")}
                           for r in relations],
+            "relation_weight": weights.relation,
             "contact_tau": {"start": p.tau_start, "final": p.tau, "anneal": p.tau_anneal},
             "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
             "final": {k: round(v, 6) for k, v in last.items() if k in ("total", "rgb", "mask", "appr", "contact",

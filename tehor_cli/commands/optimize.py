@@ -30,12 +30,17 @@ def register(app: typer.Typer) -> None:
         w_appr: float = typer.Option(1.0, "--w-appr", help="weight of L_appr (SDS / CLIP)"),
         w_contact: float = typer.Option(0.01, "--w-contact", help="weight of L_contact (metres; see LossWeights)"),
         w_collision: float = typer.Option(1.0, "--w-collision", help="weight of L_collision (mean penetration depth, m)"),
-        w_relation: float = typer.Option(1.0, "--w-relation", help="weight of L_relation (with --relation on)"),
+        w_relation: float = typer.Option(1.0, "--w-relation", help="weight of L_relation (captions without contact parts)"),
+        w_relation_contact: float = typer.Option(0.1, "--w-relation-contact",
+                                                 help="weight of L_relation when the caption names contact parts"),
+        lr_object_pose_noncontact: float = typer.Option(5e-2, "--lr-object-pose-noncontact",
+                                                        help="object pose lr for captions without contact parts "
+                                                        "(--paper-lrs: 1e-2)"),
         relation: str = typer.Option("auto", "--relation", help="auto | on | off: text relation prior from caption.json "
                                      "(auto: on when the caption has relations, parsed on the fly if needed)"),
         tau: float = typer.Option(0.10, "--tau", help="contact threshold τ (m; paper 0.10), the final one with --tau-start"),
-        tau_start: float = typer.Option(0.5, "--tau-start", help="coarse-to-fine: initial contact τ (m), annealed to "
-                                        "--tau; <= --tau disables (the paper's fixed τ)"),
+        tau_start: float = typer.Option(None, "--tau-start", help="coarse-to-fine: initial contact τ (m), annealed to "
+                                        "--tau (default: off, the paper's fixed τ)"),
         tau_anneal: float = typer.Option(0.5, "--tau-anneal", help="share of the steps over which τ anneals"),
         guidance_scale: float = typer.Option(15.0, "--guidance-scale", help="classifier-free guidance scale (SDS)"),
         t_min: float = typer.Option(0.02, "--t-min", help="smallest SDS noise level (fraction of T)"),
@@ -62,7 +67,8 @@ def register(app: typer.Typer) -> None:
             backend=guidance, sd_model=sd_model, clip_model=None if clip is None else str(clip), steps=steps,
             lr_object_pose=lr_object_pose, lr_human_pose=lr_human_pose, lr_gaussians=lr_gaussians, lr_decay=lr_decay,
             paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
-            w_collision=w_collision, w_relation=w_relation, relation=relation, tau=tau,
+            w_collision=w_collision, w_relation=w_relation, relation=relation,
+            w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
             tau_start=tau_start, tau_anneal=tau_anneal,
             guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
             upper_body_prob=upper_body_prob, resolution=resolution, renderer=renderer, seed=seed,
