@@ -69,8 +69,8 @@ DEMO_DEFAULTS: dict[str, dict[str, Any]] = {"optimize": {}}
 
 # A cheaper setting of every stage for smoke runs (the end-to-end test, `tehor demo --quick`).
 QUICK = {
-    "init-human": {"starts": 1, "global_steps": 10, "probe_steps": 5, "steps": 20, "silhouette_steps": 5,
-                   "n_gaussians": 6000},
+    "init-human": {"starts": 1, "pose_starts": "standing", "global_steps": 10, "probe_steps": 5, "steps": 20,
+                   "silhouette_steps": 5, "n_gaussians": 6000},
     "init-object": {"rotations": 128, "refine_steps": 3, "n_gaussians": 4000},
     "optimize": {"steps": 3, "turntable_frames": 4, "renderer": "torch", "resolution": 128},
 }
