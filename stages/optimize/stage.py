@@ -3,7 +3,10 @@
 Reads the init stages' files, optimizes body pose/shape, object pose (6D rotation, translation,
 log-scale) and both Gaussian sets for N steps with
 L = w_rgb L_rgb + w_mask L_mask + w_appr L_appr + w_contact L_contact + w_coll L_collision
-(+ w_rel L_relation with ``--relation on``), and writes ``optimize/``: posed ``human.ply``,
+(+ w_rel L_relation, the text relation prior: ``--relation auto`` (default) applies it whenever the
+caption has relations, parsed on the fly when caption.json lists none; weight ``w_relation`` for
+captions without contact parts, ``w_relation_contact`` (0.1) for contact captions, where L_contact
+already ties the object to the body), and writes ``optimize/``: posed ``human.ply``,
 ``object.ply``, ``body.npz``, ``object_pose.json``, ``losses.csv``, ``losses.png``,
 ``renders/`` (front before/after, 4 novel views), ``turntable.gif``, ``checkpoint.pt``.
 
@@ -19,6 +22,11 @@ little to correct the embedded (keypoint-fitted) body.  The synthetic check
 (tests/test_optimize_synthetic.py, 64², 60 steps, object perturbed 15 cm / 20°) passes with both:
 object Chamfer 17.0 cm -> 1.8 cm (defaults) and -> 4.7 cm (--paper-lrs), 0% human vertices inside
 (there the human starts at the truth, so the object pose rate, equal in both presets, carries it).
+
+Contact-dependent defaults (docs/departures.md "Optimizer defaults"): captions without contact parts
+optimize the object pose at ``lr_object_pose_noncontact`` (5e-2; the relation prior has to move the
+object by decimetres to metres), contact captions at ``lr_object_pose``.  ``tau_start`` enables a
+coarse-to-fine contact τ (off by default: no measured gain).
 
 Resume: every ``--checkpoint-every`` steps and on Ctrl-C the state is saved to
 ``.tehor-resume/optimize.pt`` in the workspace (scratch, outside the atomic outputs);
