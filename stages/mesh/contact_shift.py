@@ -15,7 +15,10 @@
    object surface, spread the same way on the human mesh with ``human_radius``.
 
 Handles whose required move exceeds ``max_shift`` are left out (the Gaussians disagree with the
-mesh there; forcing them would distort the mesh).
+mesh there; forcing them would distort the mesh); the others move at most ``thresh`` (the contact
+distance): the harmonic field is bounded by its handle values and the falloff by 1, so no vertex
+moves farther than ``thresh``.  Low-poly meshes should be refined first
+(``stages.mesh.subdivide.subdivide_to_edge``) so that the handles are local surface points.
 """
 
 from __future__ import annotations
@@ -140,6 +143,12 @@ def _targets(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, gap: floa
     return hit.point + gap * n, hit.distance
 
 
+def _cap(disp: np.ndarray, limit: float) -> np.ndarray:
+    """Displacements (H,3) scaled down so that none is longer than ``limit``."""
+    norm = np.linalg.norm(disp, axis=1, keepdims=True)
+    return disp * np.minimum(1.0, limit / np.maximum(norm, 1e-30))
+
+
 def contact_gaussians(human_means: np.ndarray, object_means: np.ndarray, thresh: float) -> tuple[np.ndarray, np.ndarray]:
     """(Nh,) and (No,) bool: Gaussians of each side within ``thresh`` of the other side's Gaussians."""
     from scipy.spatial import cKDTree
@@ -168,7 +177,7 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         ok = dist <= p.max_shift
         info["object_handles_skipped"] = int((~ok).sum())
         oh = oh[ok]
-        disp = target[ok] - object_v[oh]
+        disp = _cap(target[ok] - object_v[oh], p.thresh)
         new_o = object_v + spread_displacement(object_v, object_f, oh, disp, p.object_radius)
         info["object_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     new_h = human_v.copy()
@@ -177,7 +186,7 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         ok = dist <= p.max_shift
         info["human_handles_skipped"] = int((~ok).sum())
         hh = hh[ok]
-        disp = p.human_shift * (target[ok] - human_v[hh])
+        disp = _cap(p.human_shift * (target[ok] - human_v[hh]), p.thresh)
         new_h = human_v + spread_displacement(human_v, human_f, hh, disp, p.human_radius)
         info["human_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     else:

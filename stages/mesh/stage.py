@@ -34,6 +34,8 @@ class MeshParams:
     human_shift: float = 1.0  # fraction of the remaining gap closed by moving the human (0: object only)
     max_shift: float = 0.15  # contact handles that would move farther than this (m) are ignored
     gap: float = 0.001  # contact vertices stop this far (m) outside the other surface (0 = exactly on it)
+    max_edge: float = 0.015  # contact-shift: the object mesh is subdivided until no edge is longer (m)
+    max_faces: int = 200_000  # ... or until one more 1-to-4 round would exceed this many object faces
     smplx_dir: str | None = None  # SMPL-X model folder when optimize/body.npz is an SMPL-X body
     preview_size: int = 512  # longer side of each preview panel (pixels)
 
@@ -59,6 +61,10 @@ def _check(p: MeshParams) -> None:
         raise UsageError(f"to-mesh: --gap must be in [0, --thresh) (got {p.gap})")
     if not 0.0 <= p.human_shift <= 1.0:
         raise UsageError(f"to-mesh: --human-shift must be in [0, 1] (got {p.human_shift})")
+    if not p.max_edge > 0:
+        raise UsageError(f"to-mesh: --max-edge must be > 0 (got {p.max_edge})")
+    if p.max_faces < 1:
+        raise UsageError(f"to-mesh: --max-faces must be >= 1 (got {p.max_faces})")
     if p.preview_size < 16:
         raise UsageError(f"to-mesh: --preview-size must be >= 16 (got {p.preview_size})")
 
@@ -119,6 +125,18 @@ def _gaussians(ctx: StageContext, rel: str):
         raise UsageError(f"{e}; rerun `tehor optimize`") from None
 
 
+def _refine_object(ov: np.ndarray, of: np.ndarray, colors: np.ndarray | None, p: MeshParams, info: dict):
+    """Subdivide the posed object (V,3)/(F,3) so the shift's handles are local (see stages.mesh.subdivide).
+    The first V vertices stay the canonical ones, in order; colours (V,3) are interpolated."""
+    from stages.mesh.subdivide import longest_edge, subdivide_to_edge
+
+    before = longest_edge(ov, of)
+    ref = subdivide_to_edge(ov, of, p.max_edge, p.max_faces, attributes=colors)
+    info["object_refine"] = {"rounds": ref.rounds, "faces_before": int(len(of)), "faces_after": int(len(ref.faces)),
+                             "max_edge_before_m": before, "max_edge_after_m": ref.max_edge}
+    return ref.vertices, ref.faces, ref.attributes
+
+
 def run(ctx: StageContext, p: MeshParams) -> StageResult:
     import trimesh
 
@@ -136,6 +154,7 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
     o_pts = og.means if og is not None else ov
     info = {"body_model": model, "contact_source": source, "backend": p.backend, "thresh_m": p.thresh}
     if p.backend == "contact-shift":
+        ov, of, o_mesh_colors = _refine_object(ov, of, o_mesh_colors, p, info)
         with ctx.task("contact-consistent shift"):
             res = contact_consistent_shift(
                 hv, hf, ov, of, h_pts, o_pts,
@@ -175,7 +194,7 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
 
 STAGE = Stage(
     name="to-mesh",
-    version="2",
+    version="3",
     inputs=("optimize/body.npz", "optimize/object_pose.json"),
     optional_inputs=("optimize/human.ply", "optimize/object.ply", "camera.json"),
     outputs=("mesh/human_mesh.obj", "mesh/object_mesh.obj", "mesh/scene.glb", "mesh/preview.png", "mesh/mesh_info.json"),
