@@ -48,7 +48,7 @@ POSE_FAMILIES: dict[str, dict[str, tuple[float, float, float]]] = {
     "forearms_forward": {"left_elbow": (-0.64, 0.63, 0.0), "right_elbow": (-0.64, -0.63, 0.0)},
 }
 # caption words that put a family first (the others still compete on the fit energy)
-FAMILY_WORDS = {"sitting": ("sit", "seated", "seat", "chair", "sofa", "couch", "bench", "stool"),
+FAMILY_WORDS = {"sitting": ("sit", "seated"),  # not object words: "standing next to a chair" is no hint
                 "right_leg_raised": ("right foot", "right leg", "right knee", "feet", "kick", "step on", "stepping"),
                 "left_leg_raised": ("left foot", "left leg", "left knee", "feet", "kick", "step on", "stepping"),
                 "arms_forward": ("reach", "catch", "point", "push"), "forearms_forward": ("hold", "carry", "hand")}
