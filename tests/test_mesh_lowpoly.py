@@ -70,3 +70,58 @@ def test_unrefined_box_is_still_bounded_by_the_threshold():
     sphere, box, h_pts, o_pts = _scene()
     res = contact_consistent_shift(sphere.vertices, sphere.faces, box.vertices, box.faces, h_pts, o_pts)
     assert np.linalg.norm(res.object_vertices - box.vertices, axis=1).max() <= ShiftParams().thresh + 1e-9
+
+
+def test_to_mesh_stage_refines_an_8_vertex_box_and_keeps_it_box_like(tmp_path):
+    """The stage on an Anny body holding an 8-vertex box 2 cm off its right hand."""
+    import json
+
+    import torch
+    from test_mesh import _write_gaussians
+
+    from stages.base import StageContext
+    from stages.core.body import load_body_model
+    from stages.mesh.stage import STAGE, MeshParams
+    from stages.object.pose import save_object_pose
+
+    ws = tmp_path / "ws"
+    (ws / "optimize").mkdir(parents=True)
+    (ws / "object").mkdir()
+    body = load_body_model("anny")
+    params = body.default_params()
+    params.transl = torch.tensor([0.0, 0.0, 3.0])
+    params.save(ws / "optimize/body.npz")
+    with torch.no_grad():
+        out = body.forward(params)
+    hv = out.vertices.double().numpy()
+    hand = out.joints[body.joint_index("right_wrist")].double().numpy()
+    cube = trimesh.creation.box(extents=np.ones(3) / np.sqrt(3))  # 8 vertices, unit diagonal
+    cube.export(ws / "object/mesh.obj")
+    s, half = 0.2, 0.2 / np.sqrt(3) / 2
+    near = hv[np.linalg.norm(hv - hand, axis=1) < 0.15]
+    lateral = 1.0 if hand[0] >= 0 else -1.0
+    edge = near[:, 0].max() if lateral > 0 else near[:, 0].min()
+    t = np.array([edge + lateral * (half + 0.02), hand[1], hand[2]])
+    save_object_pose(ws / "optimize/object_pose.json", np.eye(3), t, s)
+    posed = np.asarray(cube.vertices) * s + t
+    _write_gaussians(ws / "optimize/human.ply", hv[::3], (1.0, 0.0, 0.0))
+    o_pts = trimesh.sample.sample_surface(trimesh.Trimesh(posed, cube.faces), 3000, seed=0)[0]
+    _write_gaussians(ws / "optimize/object.ply", o_pts, (0.0, 0.0, 1.0))
+
+    res_dir = tmp_path / "out"
+    res_dir.mkdir()
+    result = STAGE.run(StageContext(ws=ws, out=res_dir, stage="to-mesh"), MeshParams())
+    obj = trimesh.load(res_dir / "mesh/object_mesh.obj", process=False)
+    ov = np.asarray(obj.vertices)
+    refine = json.loads((res_dir / "mesh/mesh_info.json").read_text())["object_refine"]
+    assert refine["faces_before"] == 12 and refine["max_edge_after_m"] <= 0.015
+    assert len(ov) > 1000 and len(obj.faces) == refine["faces_after"]
+    corner_move = np.linalg.norm(ov[:8] - posed, axis=1)  # canonical vertices first, same order
+    assert corner_move.max() <= 0.05 + 1e-6, corner_move
+    assert result.info["shift"]["object_max_move_m"] <= 0.05 + 1e-9
+    far = np.abs(posed[:, 0] - t[0] - lateral * half) < 1e-6  # the far face's 4 corners
+    assert far.sum() == 4 and corner_move[far].max() < 2e-3
+    human = trimesh.load(res_dir / "mesh/human_mesh.obj", process=False)
+    assert closest_on_mesh(np.asarray(human.vertices), (ov, np.asarray(obj.faces))).distance.min() < 1.5e-3
+    oc = np.asarray(obj.visual.vertex_colors)[:, :3]
+    assert (oc[:, 2] > 200).all() and (oc[:, 0] < 50).all()  # colours from the (blue) object Gaussians

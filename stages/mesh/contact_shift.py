@@ -33,7 +33,7 @@ from stages.core.geometry.nearest import closest_on_mesh
 @dataclass
 class ShiftParams:
     thresh: float = 0.05  # Gaussian contact distance (m), the paper's 5 cm
-    object_radius: float = 0.10  # falloff radius of the object displacement (m of graph distance)
+    object_radius: float = 0.05  # falloff radius of the object displacement (m of graph distance)
     human_radius: float = 0.05  # falloff radius of the human displacement (m)
     human_shift: float = 1.0  # fraction of the remaining gap the human closes (0 = object only)
     max_shift: float = 0.15  # handles needing a larger move are ignored (m)

@@ -29,7 +29,7 @@ HUMAN_DEFAULT_RGB = (0.75, 0.62, 0.55)
 class MeshParams:
     backend: str = "contact-shift"  # contact-shift | direct
     thresh: float = 0.05  # Gaussians closer than this (m) are in contact (paper: 5 cm)
-    object_radius: float = 0.10  # how far the object's local shift reaches (m, along the surface)
+    object_radius: float = 0.05  # how far the object's local shift reaches (m, along the surface)
     human_radius: float = 0.05  # how far the human's local shift reaches (m)
     human_shift: float = 1.0  # fraction of the remaining gap closed by moving the human (0: object only)
     max_shift: float = 0.15  # contact handles that would move farther than this (m) are ignored
