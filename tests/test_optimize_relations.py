@@ -38,7 +38,7 @@ def _run(ws, tmp_path, **kw):
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
     params = OptimizeParams(**{**dict(steps=2, resolution=SIZE, turntable_frames=2, checkpoint_every=0,
-                                      sdf_every=2, backend="none"), **kw})
+                                      sdf_every=2, backend="none", relation="auto"), **kw})
     res = STAGE.run(StageContext(ws=ws, out=out, stage="optimize"), params)
     with open(out / "optimize/losses.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -52,13 +52,13 @@ def _caption(ws, **changes):
     return cap
 
 
-def test_relation_default_is_auto_and_parses_relations_on_the_fly(ws, tmp_path):
+def test_relation_default_is_off_and_auto_parses_relations_on_the_fly(ws, tmp_path):
     from stages.optimize.stage import OptimizeParams
 
-    assert OptimizeParams().relation == "auto"
+    assert OptimizeParams().relation == "off"
     cap = json.loads((ws / "caption.json").read_text())
     assert "relations" not in cap and "holding" in cap["holistic"]
-    res, rows = _run(ws, tmp_path)
+    res, rows = _run(ws, tmp_path, relation="auto")
     applied = [r["relation"] for r in res.info["relations"]]
     assert applied == ["holding"]
     assert "rel_holding" in rows[0] and "relation" in rows[0]
@@ -129,14 +129,15 @@ def test_contact_dependent_relation_weight_and_object_lr():
     assert relation_weight(p, rels, contact=True) == p.w_relation_contact
     assert relation_weight(p, [], contact=False) == 0.0
     assert effective_lrs(p, contact=True)["lr_object_pose"] == p.lr_object_pose
-    assert effective_lrs(p, contact=False)["lr_object_pose"] == p.lr_object_pose_noncontact
-    assert effective_lrs(OptimizeParams(lr_object_pose_noncontact=None), contact=False)["lr_object_pose"] == p.lr_object_pose
+    assert effective_lrs(p, contact=False)["lr_object_pose"] == p.lr_object_pose  # default: no special rate
+    assert effective_lrs(OptimizeParams(lr_object_pose_noncontact=5e-2), contact=False)["lr_object_pose"] == 5e-2
+    assert effective_lrs(OptimizeParams(lr_object_pose_noncontact=5e-2), contact=True)["lr_object_pose"] == p.lr_object_pose
     assert effective_lrs(OptimizeParams(paper_lrs=True), contact=False) == PAPER_LRS
 
 
 def test_noncontact_caption_uses_its_weight_and_lr(ws, tmp_path):
     _caption(ws, contact=[], holistic="A person standing next to a wooden block.")
-    res, rows = _run(ws, tmp_path)
+    res, rows = _run(ws, tmp_path, lr_object_pose_noncontact=5e-2)
     assert [r["relation"] for r in res.info["relations"]] == ["next to"]
     assert res.info["relation_weight"] == 1.0 and res.info["learning_rates"]["lr_object_pose"] == 5e-2
     assert float(rows[0]["lr_object_pose"]) == pytest.approx(5e-2)

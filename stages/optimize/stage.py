@@ -3,8 +3,9 @@
 Reads the init stages' files, optimizes body pose/shape, object pose (6D rotation, translation,
 log-scale) and both Gaussian sets for N steps with
 L = w_rgb L_rgb + w_mask L_mask + w_appr L_appr + w_contact L_contact + w_coll L_collision
-(+ w_rel L_relation, the text relation prior: ``--relation auto`` (default) applies it whenever the
-caption has relations, parsed on the fly when caption.json lists none; weight ``w_relation`` for
+(+ w_rel L_relation, the text relation prior, off by default (see ``OptimizeParams.relation``):
+``--relation auto`` applies it whenever the caption has relations, parsed on the fly when
+caption.json lists none; weight ``w_relation`` for
 captions without contact parts, ``w_relation_contact`` (0.1) for contact captions, where L_contact
 already ties the object to the body), and writes ``optimize/``: posed ``human.ply``,
 ``object.ply``, ``body.npz``, ``object_pose.json``, ``losses.csv``, ``losses.png``,
@@ -23,9 +24,8 @@ little to correct the embedded (keypoint-fitted) body.  The synthetic check
 object Chamfer 17.0 cm -> 1.8 cm (defaults) and -> 4.7 cm (--paper-lrs), 0% human vertices inside
 (there the human starts at the truth, so the object pose rate, equal in both presets, carries it).
 
-Contact-dependent defaults (docs/departures.md "Optimizer defaults"): captions without contact parts
-optimize the object pose at ``lr_object_pose_noncontact`` (5e-2; the relation prior has to move the
-object by decimetres to metres), contact captions at ``lr_object_pose``.  ``tau_start`` enables a
+Contact-dependent option (docs/departures.md "Optimizer defaults"): captions without contact parts
+can optimize the object pose at ``lr_object_pose_noncontact`` (default None = ``lr_object_pose``).  ``tau_start`` enables a
 coarse-to-fine contact τ (off by default: no measured gain).
 
 Resume: every ``--checkpoint-every`` steps and on Ctrl-C the state is saved to
@@ -84,11 +84,14 @@ class OptimizeParams:
     # ties the object to the body, and a mis-fitted body makes the relation drag the object off the
     # image evidence (synthetic sit-on, 40 steps: object CD 3.3 -> 21.7 cm at weight 1).  See departures.md.
     w_relation_contact: float = 0.1
-    # object pose lr when the caption names no contact parts (None: lr_object_pose).  The relation prior
-    # is then the only link to the body and must move the object by decimetres to metres; 5e-2 halved the
-    # non-contact object CD, but on contact scenes it let sit-on's chair slide 42 cm (so they keep 1e-2).
-    lr_object_pose_noncontact: float | None = 5e-2
-    relation: str = "auto"  # auto (on when the caption has relations) | on | off
+    # object pose lr when the caption names no contact parts (None: lr_object_pose).  5e-2 helped the
+    # relation prior move objects that init-object had placed metres off; once init-object's depth cues
+    # put them within ~10 cm it only added drift, so the default is the paper's rate (docs/departures.md).
+    lr_object_pose_noncontact: float | None = None
+    # The text relation prior: off by default.  On the 12-scene synthetic benchmark with the current
+    # init (object within ~5-15 cm) it moved non-contact objects away: mean CD_object 8.7 cm before,
+    # 8.4 after with the prior off, 23.3 with it on (w 1, paper lrs).  "auto" = on when relations exist.
+    relation: str = "off"  # off | auto | on
     tau: float = 0.10
     # coarse-to-fine contact τ (m), annealed to tau; None: the paper's fixed τ.  Off by default: on the
     # synthetic scenes (40 steps, 128²) 0.5 m gave no measurable gain (see docs/departures.md).

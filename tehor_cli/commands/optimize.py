@@ -33,10 +33,10 @@ def register(app: typer.Typer) -> None:
         w_relation: float = typer.Option(1.0, "--w-relation", help="weight of L_relation (captions without contact parts)"),
         w_relation_contact: float = typer.Option(0.1, "--w-relation-contact",
                                                  help="weight of L_relation when the caption names contact parts"),
-        lr_object_pose_noncontact: float = typer.Option(5e-2, "--lr-object-pose-noncontact",
+        lr_object_pose_noncontact: float = typer.Option(None, "--lr-object-pose-noncontact",
                                                         help="object pose lr for captions without contact parts "
-                                                        "(--paper-lrs: 1e-2)"),
-        relation: str = typer.Option("auto", "--relation", help="auto | on | off: text relation prior from caption.json "
+                                                        "(default: --lr-object-pose)"),
+        relation: str = typer.Option("off", "--relation", help="off | auto | on: text relation prior from caption.json "
                                      "(auto: on when the caption has relations, parsed on the fly if needed)"),
         tau: float = typer.Option(0.10, "--tau", help="contact threshold τ (m; paper 0.10), the final one with --tau-start"),
         tau_start: float = typer.Option(None, "--tau-start", help="coarse-to-fine: initial contact τ (m), annealed to "
