@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from stages.base import BackendUnavailable
 from stages.core.body import COCO17, GENERIC_JOINTS, BodyParams, load_body_model
-from stages.core.body.rotations import (
+from stages.core.rotations import (
     axis_angle_to_matrix,
     matrix_to_axis_angle,
     matrix_to_quat,

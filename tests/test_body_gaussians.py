@@ -79,7 +79,7 @@ def test_posed_follows_the_posed_mesh(anny_body, hg):
     assert (g.means[hand] - wrist).norm(dim=1).max() < 0.25
     # rigidly skinned anchors rotate with their bone
     R = out.bone_transforms[anny_body.joint_index("head"), :3, :3]
-    from stages.core.body.rotations import quat_to_matrix
+    from stages.core.rotations import quat_to_matrix
 
     head_only = (hg.skin_weights[:, 0] > 0.999) & (hg.skin_indices[:, 0] == anny_body.joint_index("head"))
     assert head_only.sum() > 10

@@ -63,7 +63,7 @@ def test_backward_limit_keeps_thighs_in_front(anny_body, seated_scene):
     assert r.family == "sitting"
     with torch.no_grad():
         out = anny_body.forward(r.params, vertices=False)
-    from stages.core.body.rotations import axis_angle_to_matrix
+    from stages.core.rotations import axis_angle_to_matrix
 
     R = axis_angle_to_matrix(r.params.global_orient)
     for side in ("left", "right"):

@@ -146,7 +146,7 @@ def test_mesh_to_gaussians_on_surface_thin_along_normal_and_coloured():
     scales = g.log_scales.exp()
     assert (scales[:, 2] < 0.2 * scales[:, 0]).all()
     # the Gaussian's third axis is the radial direction (sphere normal)
-    from stages.core.render.project import quat_to_rotmat  # renderer's own convention
+    from stages.core.rotations import quat_to_matrix as quat_to_rotmat  # the renderer's convention
 
     Rm = quat_to_rotmat(g.quats)
     cos = (Rm[:, :, 2] * (g.means / r[:, None])).sum(1).abs()

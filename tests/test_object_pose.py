@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from stages.core.gaussians import similarity_transform
 from stages.core.mesh_io import vertex_colors
+from stages.core.rotations import matrix_to_quat as torch_matrix_to_quat
 from stages.object.fixture import jittered_box, make_object_scene
 from stages.object.masks import grabcut_mask
 from stages.object.object_gaussians import mesh_to_gaussians
@@ -27,8 +29,6 @@ from stages.object.pose import (
 from stages.object.pose_init import make_search_view, search_pose, solve_placement
 from stages.object.pose_refine import (
     axis_angle_to_matrix_t,
-    matrix_to_quat_t,
-    posed_gaussians,
     refine_pose_iou,
 )
 from stages.object.raster import mask_iou, project, render_mesh, silhouette
@@ -93,7 +93,7 @@ def test_torch_rotation_fast_paths_match_reference_forward_and_gradients():
     (J,) = torch.autograd.functional.jacobian(axis_angle_to_matrix_t, (z,))
     np.testing.assert_allclose(J[0, 1, 2].item(), -1.0, atol=1e-6)  # d R01 / d v2 = -1
     R = axis_angle_to_matrix(np.array([0.3, -0.2, 0.5]))
-    np.testing.assert_allclose(matrix_to_quat_t(torch.tensor(R)).numpy(), matrix_to_quat(R), atol=1e-12)
+    np.testing.assert_allclose(torch_matrix_to_quat(torch.tensor(R)).numpy(), matrix_to_quat(R), atol=1e-12)
 
 
 def test_uniform_rotations_cover_so3():
@@ -191,11 +191,11 @@ def test_posed_gaussians_follow_the_pose_and_refinement_never_worsens():
     sc = make_object_scene(4, size=96)
     g = mesh_to_gaussians(sc.mesh, n=1500)
     R, t, s = (torch.tensor(x, dtype=torch.float32) for x in (sc.R, sc.t, sc.s))
-    pg = posed_gaussians(g, R, t, s)
+    pg = similarity_transform(g, R, t, s)
     np.testing.assert_allclose(pg.means.numpy(), (sc.s * g.means.double().numpy() @ sc.R.T + sc.t), atol=1e-5)
     np.testing.assert_allclose(pg.log_scales.numpy(), g.log_scales.numpy() + np.log(sc.s), atol=1e-6)
     # posed quaternion rotates the local frame: R_world = R @ R_local
-    from stages.core.render.project import quat_to_rotmat
+    from stages.core.rotations import quat_to_matrix as quat_to_rotmat
 
     np.testing.assert_allclose(quat_to_rotmat(pg.quats).numpy(), (R @ quat_to_rotmat(g.quats)).numpy(), atol=1e-5)
     # start from a perturbed pose: the result's exact IoU is >= the start's

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from stages.core.gaussians import similarity_transform
+from stages.core.rotations import matrix_to_quat
 from stages.optimize.losses import LossWeights, contact_loss, contact_loss_reference
 from stages.optimize.pose import (
     ObjectPose,
-    matrix_to_quat,
     matrix_to_rotation_6d,
-    pose_gaussians,
     rotation_6d_to_matrix,
 )
 from stages.optimize.views import ELEVATION_DEG, SCENE_RADIUS, UPPER_RADIUS, camera_position, sample_view
@@ -36,7 +36,7 @@ def test_rotation_6d_round_trip_and_any_vector_is_a_rotation():
 
 
 def test_matrix_to_quat_matches_rotation_and_gradients_flow():
-    from stages.core.body.rotations import quat_to_matrix
+    from stages.core.rotations import quat_to_matrix
 
     for seed in range(6):
         R = _random_rotation(seed)
@@ -47,7 +47,7 @@ def test_matrix_to_quat_matches_rotation_and_gradients_flow():
 
     g = Gaussians(torch.randn(10, 3), torch.nn.functional.normalize(torch.randn(10, 4), dim=1), torch.zeros(10, 3),
                   torch.zeros(10), torch.rand(10, 3))
-    w = pose_gaussians(g, pose.R(), pose.t, pose.s())
+    w = similarity_transform(g, pose.R(), pose.t, pose.s())
     torch.testing.assert_close(w.means, 0.4 * g.means @ pose.R().T + pose.t)
     (w.means.sum() + w.quats.sum() + w.log_scales.sum()).backward()
     assert all(torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0 for t in pose.tensors().values())

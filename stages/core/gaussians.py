@@ -86,3 +86,21 @@ class Gaussians:
                 raise ValueError(f"Gaussians.{name} has shape {tuple(t.shape)}, expected {shape}")
             if not torch.isfinite(t).all():
                 raise ValueError(f"Gaussians.{name} contains NaN or Inf")
+
+
+def similarity_transform(g: Gaussians, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> Gaussians:
+    """Gaussians under x -> s R x + t: means s R x + t, quats q_R q, log_scales + log s.
+
+    R (3, 3), t (3,), s scalar tensor; differentiable in all three and in ``g``'s tensors.
+    """
+    from stages.core.rotations import matrix_to_quat, quat_multiply
+
+    q = g.quats / g.quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return Gaussians(
+        means=s * g.means @ R.T + t,
+        quats=quat_multiply(matrix_to_quat(R).expand_as(q), q),
+        log_scales=g.log_scales + torch.log(s),
+        opacity_logits=g.opacity_logits,
+        rgb=g.rgb,
+        sh_rest=g.sh_rest,
+    )

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from stages.core.body import BodyParams, HumanGaussians
-from stages.core.body.rotations import quat_to_matrix
+from stages.core.rotations import quat_to_matrix
 from stages.core.camera import Camera
 
 

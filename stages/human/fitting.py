@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from stages.core.body import COCO17, BodyModel, BodyParams, HumanGaussians
-from stages.core.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from stages.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from stages.core.camera import Camera
 
 FIT_JOINTS = ("spine1", "spine2", "spine3", "neck", "head", "left_collar", "right_collar", "left_shoulder",

@@ -188,7 +188,7 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
 
         canon = read_ply(p.gaussians)
         if model == "smplx":  # LHM-style canonical Gaussians live in SMPL-X's own canonical frame
-            from stages.core.body.rotations import matrix_to_quat, quat_multiply
+            from stages.core.rotations import matrix_to_quat, quat_multiply
 
             canon.means = body.native_to_canonical(canon.means, params.shape)
             canon.quats = quat_multiply(matrix_to_quat(body._C)[None].expand(len(canon), 4), canon.quats)

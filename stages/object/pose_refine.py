@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stages.core.gaussians import Gaussians
+from stages.core.gaussians import Gaussians, similarity_transform
 
 REFINE_SIZE = 96
 MAX_GAUSSIANS = 4000
@@ -30,38 +30,6 @@ def axis_angle_to_matrix_t(v: torch.Tensor) -> torch.Tensor:
     a = torch.sin(theta) / theta
     b = (1 - torch.cos(theta)) / (theta2 + 1e-12)
     return torch.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
-
-
-def matrix_to_quat_t(R: torch.Tensor) -> torch.Tensor:
-    """(3, 3) -> wxyz (4,), differentiable for rotations away from 180 deg about an axis (w > 0 branch)."""
-    w = torch.sqrt(torch.clamp(1 + R[0, 0] + R[1, 1] + R[2, 2], min=1e-8)) / 2
-    return torch.stack([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
-
-
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of wxyz quaternions, broadcasting (…, 4)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], -1)
-
-
-def posed_gaussians(g: Gaussians, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> Gaussians:
-    """Canonical Gaussians -> world: means s R x + t, quats q_R * q, log_scales + log s (differentiable)."""
-    q = g.quats / g.quats.norm(dim=-1, keepdim=True)
-    qR = matrix_to_quat_t(R)
-    return Gaussians(
-        means=s * g.means @ R.T + t,
-        quats=quat_mul(qR.expand_as(q), q),
-        log_scales=g.log_scales + torch.log(s),
-        opacity_logits=g.opacity_logits,
-        rgb=g.rgb,
-        sh_rest=g.sh_rest,
-    )
 
 
 def soft_iou(alpha: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -114,7 +82,7 @@ def refine_pose_iou(g: Gaussians, R: np.ndarray, t: np.ndarray, s: float, mask: 
         delta = dt * z0 if not fix_depth else torch.cat([dt[:2] * z0, dt.new_zeros(1)])
         tk = t0 + delta
         sk = float(s) * torch.exp(dlogs)  # dlogs stays 0 unless the depth is fixed
-        out = render(posed_gaussians(g, Rk, tk, sk), viewmat, Kc, w, h, backend=backend)
+        out = render(similarity_transform(g, Rk, tk, sk), viewmat, Kc, w, h, backend=backend)
         loss = 1.0 - soft_iou(out.alpha, target, weight)
         loss.backward()
         opt.step()

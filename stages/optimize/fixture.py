@@ -82,6 +82,7 @@ def make_hoi_workspace(ws: Path, size: int = 128, n_human: int = 8000, n_object:
     """Write a complete optimize-ready workspace into ``ws`` and return the truth."""
     from stages.core.body import load_body_model
     from stages.core.body.human_gaussians import HumanGaussians
+    from stages.core.gaussians import similarity_transform
     from stages.core.imageio import write_mask, write_rgb
     from stages.core.mesh_io import save_mesh
     from stages.core.ply import write_ply
@@ -89,7 +90,6 @@ def make_hoi_workspace(ws: Path, size: int = 128, n_human: int = 8000, n_object:
     from stages.object.fixture import asymmetric_mesh, textured_background
     from stages.object.object_gaussians import mesh_to_gaussians
     from stages.object.pose import save_object_pose
-    from stages.optimize.pose import pose_gaussians
 
     ws = Path(ws)
     for sub in ("masks", "human", "object"):
@@ -110,7 +110,7 @@ def make_hoi_workspace(ws: Path, size: int = 128, n_human: int = 8000, n_object:
     bg = textured_background(size, size, seed + 7)
     with torch.no_grad():
         human = hg.posed(params)
-        world_obj = pose_gaussians(obj, torch.tensor(R, dtype=torch.float32), torch.tensor(t, dtype=torch.float32),
+        world_obj = similarity_transform(obj, torch.tensor(R, dtype=torch.float32), torch.tensor(t, dtype=torch.float32),
                                    torch.tensor(s, dtype=torch.float32))
         from stages.core.gaussians import Gaussians
 

@@ -18,8 +18,8 @@ import torch
 from stages.core.body.human_gaussians import HumanGaussians
 from stages.core.body.model import BodyModel
 from stages.core.body.params import BodyOutput, BodyParams
-from stages.core.gaussians import Gaussians
-from stages.optimize.pose import ObjectPose, pose_gaussians, pose_points
+from stages.core.gaussians import Gaussians, similarity_transform
+from stages.optimize.pose import ObjectPose, pose_points
 
 GROUPS = ("object_pose", "human_pose", "gaussians")
 HUMAN_ATTRS = ("offsets", "quats", "log_scales", "opacity_logits", "rgb")
@@ -124,7 +124,7 @@ class Scene:
         else:
             human = self.human.posed(self.params, out)
         R, t, s = self.pose.R(), self.pose.t, self.pose.s()
-        return SceneForward(out, human, pose_gaussians(self.object, R, t, s), R, t, s)
+        return SceneForward(out, human, similarity_transform(self.object, R, t, s), R, t, s)
 
     def object_points(self, fwd: SceneForward) -> torch.Tensor:
         """World object points (Q, 3) for collision: posed mesh vertices, else Gaussian centres."""

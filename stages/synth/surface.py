@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stages.core.body.rotations import matrix_to_quat
+from stages.core.rotations import matrix_to_quat
 from stages.core.gaussians import Gaussians
 from stages.core.geometry.sampling import face_areas, sample_surface
 

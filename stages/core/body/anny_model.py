@@ -16,7 +16,7 @@ import torch
 
 from stages.core.body.model import COCO17, BodyModel, rigid
 from stages.core.body.parts import TORSO, PartRig, segment_parts
-from stages.core.body.rotations import axis_angle_to_matrix
+from stages.core.rotations import axis_angle_to_matrix
 
 # body = ANNY_TO_BODY @ anny  (x' = x, y' = -z, z' = y): proper rotation.
 ANNY_TO_BODY = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

@@ -25,7 +25,6 @@ import torch
 
 from stages.core.body.model import BodyModel
 from stages.core.body.params import BodyOutput, BodyParams
-from stages.core.body.rotations import matrix_to_quat, quat_multiply
 from stages.core.body.skinning import (
     blend_quats,
     blend_quats_reference,
@@ -36,6 +35,7 @@ from stages.core.body.skinning import (
     sparsify,
 )
 from stages.core.gaussians import Gaussians
+from stages.core.rotations import matrix_to_quat, quat_multiply
 
 BINDING_VERSION = 1
 DEFAULT_N = 40_000

@@ -15,9 +15,9 @@ import torch
 
 from stages.core.body.params import BodyOutput, BodyParams
 from stages.core.body.parts import part_sets
-from stages.core.body.rotations import axis_angle_to_matrix
 from stages.core.body.skinning import densify, lbs
 from stages.core.body.vocabulary import PARTS, normalize_part
+from stages.core.rotations import axis_angle_to_matrix
 
 # COCO-17 keypoint names in COCO order.
 COCO17 = (

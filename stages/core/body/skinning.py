@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from stages.core.body.rotations import matrix_to_quat
+from stages.core.rotations import matrix_to_quat
 
 
 def blend_transforms(dense_weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:

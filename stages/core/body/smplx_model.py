@@ -17,8 +17,8 @@ from stages.base import BackendUnavailable
 from stages.core.body.model import COCO17, BodyModel, rigid
 from stages.core.body.params import BodyParams
 from stages.core.body.parts import TORSO, PartRig, segment_parts
-from stages.core.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from stages.core.body.skinning import sparsify
+from stages.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 SMPLX_TO_BODY = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
 SMPLX_HINT = ("register at https://smpl-x.is.tue.mpg.de, download the SMPL-X model files and pass "

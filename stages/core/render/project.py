@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from stages.core.gaussians import Gaussians
+from stages.core.rotations import quat_to_matrix
 
 MIP_2D_VARIANCE = 0.1  # px^2, Mip-Splatting's 2D Mip filter
 DILATION_3DGS = 0.3  # px^2, classic 3DGS screen-space dilation (used when mip_2d=False)
@@ -71,20 +72,6 @@ class Splats:
     @property
     def n_visible(self) -> int:
         return int(self.visible.sum())
-
-
-def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
-    """(N, 4) wxyz (any norm) -> (N, 3, 3) rotation matrices."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def eval_sh_colors(rgb: torch.Tensor, sh_rest: torch.Tensor | None, dirs: torch.Tensor) -> torch.Tensor:
@@ -165,7 +152,7 @@ def project(
     J = torch.stack([fx / z, zero, -fx * tx / z, zero, fy / z, -fy * ty / z], -1).reshape(-1, 2, 3)
     # A = J Rw Rq (N, 2, 3); Sigma2 = A diag(s^2) A^T.  Written with broadcasting, not bmm.
     JR = (J.reshape(-1, 3) @ Rw).reshape(-1, 2, 3)
-    A = (JR[:, :, :, None] * quat_to_rotmat(g.quats)[:, None, :, :]).sum(2)
+    A = (JR[:, :, :, None] * quat_to_matrix(g.quats)[:, None, :, :]).sum(2)
     a = (A[:, 0] * A[:, 0] * s2).sum(-1)
     b = (A[:, 0] * A[:, 1] * s2).sum(-1)
     c = (A[:, 1] * A[:, 1] * s2).sum(-1)
