@@ -14,13 +14,6 @@ from scipy.spatial.transform import Rotation
 
 from stages.base import BackendUnavailable
 from stages.core.body import COCO17, GENERIC_JOINTS, BodyParams, load_body_model
-from stages.core.rotations import (
-    axis_angle_to_matrix,
-    matrix_to_axis_angle,
-    matrix_to_quat,
-    quat_multiply,
-    quat_to_matrix,
-)
 from stages.core.body.skinning import (
     blend_quats,
     blend_quats_reference,
@@ -30,6 +23,13 @@ from stages.core.body.skinning import (
     sparsify,
 )
 from stages.core.body.vocabulary import CENTRAL, PARTS, mirror, normalize_part
+from stages.core.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_axis_angle,
+    matrix_to_quat,
+    quat_multiply,
+    quat_to_matrix,
+)
 
 anny_body = pytest.fixture(scope="session")(fixtures_human.anny)
 

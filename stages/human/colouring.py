@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from stages.core.body import BodyParams, HumanGaussians
-from stages.core.rotations import quat_to_matrix
 from stages.core.camera import Camera
+from stages.core.rotations import quat_to_matrix
 
 
 def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from stages.core.body import COCO17, BodyModel, BodyParams, HumanGaussians
-from stages.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from stages.core.camera import Camera
+from stages.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 FIT_JOINTS = ("spine1", "spine2", "spine3", "neck", "head", "left_collar", "right_collar", "left_shoulder",
               "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip",

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stages.core.rotations import matrix_to_quat
 from stages.core.gaussians import Gaussians
 from stages.core.geometry.sampling import face_areas, sample_surface
+from stages.core.rotations import matrix_to_quat
 
 
 def surface_gaussians(
