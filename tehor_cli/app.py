@@ -74,13 +74,7 @@ def _global(
 
 
 for _name in COMMANDS:
-    try:
-        _mod = importlib.import_module(f"tehor_cli.commands.{_name}")
-    except ModuleNotFoundError as _e:  # a command whose module has not landed yet
-        if _e.name != f"tehor_cli.commands.{_name}":
-            raise
-        continue
-    _mod.register(app)
+    importlib.import_module(f"tehor_cli.commands.{_name}").register(app)
 
 
 def main() -> None:
