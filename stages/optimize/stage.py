@@ -74,11 +74,12 @@ class OptimizeParams:
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1  # final / initial learning rate (exponential decay)
     paper_lrs: bool = False
-    w_rgb: float = 1.0
-    w_mask: float = 1.0
-    w_appr: float = 1.0
-    w_contact: float = 0.01
-    w_collision: float = 1.0
+    # term weights: LossWeights (stages/optimize/losses.py) holds the defaults and why
+    w_rgb: float = LossWeights.rgb
+    w_mask: float = LossWeights.mask
+    w_appr: float = LossWeights.appr
+    w_contact: float = LossWeights.contact
+    w_collision: float = LossWeights.collision
     w_relation: float = 1.0
     # L_relation weight when the caption names contact parts: there L_contact (the paper's term) already
     # ties the object to the body, and a mis-fitted body makes the relation drag the object off the
