@@ -56,7 +56,7 @@ def test_shift_pulls_plate_onto_sphere_smoothly_without_tearing():
     h_pts = human.sample(4000, seed=0)
     o_pts = np.asarray(obj.vertices)
     res = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces, np.asarray(h_pts), o_pts,
-                                   ShiftParams(human_shift=0.0, gap=0.0))
+                                   ShiftParams(human_shift=0.0, gap=0.0, target="zero"))
     assert len(res.object_handles) > 0 and res.info["contact_gaussians_object"] > 0
     gap = closest_on_mesh(res.object_vertices[res.object_handles], human).distance
     assert gap.max() < 1e-9  # handles lie on the human surface
@@ -78,7 +78,7 @@ def test_shift_moves_human_too_and_nothing_without_contact():
     human = sphere()
     obj = plate_with_seam(0.33)
     res = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces,
-                                   human.vertices, obj.vertices, ShiftParams(human_shift=1.0))
+                                   human.vertices, obj.vertices, ShiftParams(human_shift=1.0, target="zero"))
     assert res.info["human_handles"] > 0
     assert res.info["human_handle_gap_after_m"] == pytest.approx(0.001, abs=1e-6)  # the default 1 mm gap
     # ... on the outside: the contact vertices are not inside the object by winding number
@@ -89,6 +89,30 @@ def test_shift_moves_human_too_and_nothing_without_contact():
                                    human.vertices, obj.vertices + [0, 0, 0.5])
     assert far.info["object_handles"] == 0 and far.info["human_handles"] == 0
     np.testing.assert_array_equal(far.object_vertices, obj.vertices + [0, 0, 0.5])
+
+
+def test_gaussian_gap_target_closes_only_what_the_gaussians_do_not_have():
+    human = sphere()
+    obj = plate_with_seam(0.33)  # the meshes are 3 cm apart
+    # Gaussians on the meshes: they agree with the meshes (3 cm is not contact), so nothing moves
+    same = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces,
+                                    np.asarray(human.sample(4000, seed=0)), np.asarray(obj.vertices), ShiftParams())
+    assert same.info["object_handles"] > 0
+    np.testing.assert_allclose(same.object_vertices, obj.vertices, atol=5e-3)  # vs 3 cm with "zero"
+    np.testing.assert_allclose(same.human_vertices, human.vertices, atol=5e-3)
+    # human Gaussians 3 cm outside the sphere mesh (the top ones touch the plate): every handle closes the
+    # 3 cm the meshes have and the Gaussians do not; where the Gaussians touch, the plate is glued on
+    pts = np.asarray(human.sample(4000, seed=0))
+    grown = pts * (1.0 + 0.03 / np.linalg.norm(pts, axis=1, keepdims=True))
+    glued = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces, grown,
+                                     np.asarray(obj.vertices), ShiftParams(human_shift=0.0, gap=0.0))
+    before = closest_on_mesh(obj.vertices[glued.object_handles], human).distance
+    after = closest_on_mesh(glued.object_vertices[glued.object_handles], human).distance
+    assert len(glued.object_handles) > 0 and after.min() < 0.005
+    assert 0.02 < np.median(before - after) < 0.035
+    with pytest.raises(ValueError, match="target"):
+        contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces, pts, np.asarray(obj.vertices),
+                                 ShiftParams(target="glue"))
 
 
 # ---- the stage ------------------------------------------------------------------------------
@@ -154,7 +178,7 @@ def test_to_mesh_stage_writes_contact_consistent_coloured_meshes(hoi_workspace, 
     from stages.core.geometry import load_mesh
 
     ws, hv, body, t = hoi_workspace
-    result, out = _run(ws, tmp_path)
+    result, out = _run(ws, tmp_path, shift_target="zero")  # the paper's gluing
     for rel in ("mesh/human_mesh.obj", "mesh/object_mesh.obj", "mesh/scene.glb", "mesh/preview.png", "mesh/mesh_info.json"):
         assert (out / rel).is_file(), rel
     human = load_mesh(out / "mesh/human_mesh.obj")

@@ -43,7 +43,7 @@ def test_subdivision_keeps_vertices_first_and_interpolates_attributes():
 
 def test_shift_on_low_poly_box_is_local_bounded_and_closes_the_gap():
     sphere, box, h_pts, o_pts = _scene()
-    p = ShiftParams()
+    p = ShiftParams(target="zero")  # glue (Gaussians on the meshes agree with them: "gaussians" would not move)
     ref = subdivide_to_edge(box.vertices, box.faces, 0.015)
     res = contact_consistent_shift(sphere.vertices, sphere.faces, ref.vertices, ref.faces, h_pts, o_pts, p)
     move = np.linalg.norm(res.object_vertices - ref.vertices, axis=1)
@@ -110,7 +110,7 @@ def test_to_mesh_stage_refines_an_8_vertex_box_and_keeps_it_box_like(tmp_path):
 
     res_dir = tmp_path / "out"
     res_dir.mkdir()
-    result = STAGE.run(StageContext(ws=ws, out=res_dir, stage="to-mesh"), MeshParams())
+    result = STAGE.run(StageContext(ws=ws, out=res_dir, stage="to-mesh"), MeshParams(shift_target="zero"))
     obj = trimesh.load(res_dir / "mesh/object_mesh.obj", process=False)
     ov = np.asarray(obj.vertices)
     refine = json.loads((res_dir / "mesh/mesh_info.json").read_text())["object_refine"]

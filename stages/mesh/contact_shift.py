@@ -14,6 +14,14 @@
 4. Human handles then move (fraction ``human_shift``) to their closest point on the shifted
    object surface, spread the same way on the human mesh with ``human_radius``.
 
+How far a handle moves (``target``): ``"zero"`` (the paper's words) moves it onto the other surface;
+``"gaussians"`` (default) closes only the part of the mesh gap the Gaussians do not have: a handle
+whose mesh gap is ``d`` and whose nearest Gaussian lies ``g`` from the other side's Gaussians moves
+``max(0, 1 - g / d)`` of the way.  Where the Gaussians touch (``g = 0``) both agree; where Gaussians
+and meshes are equally far apart (4 cm between a hand and a box is not contact) "zero" would glue
+them and drag the neighbourhood along, which on the synthetic benchmark tripled the predicted
+contact area (docs/departures.md, "Contact shift").
+
 Handles whose required move exceeds ``max_shift`` are left out (the Gaussians disagree with the
 mesh there; forcing them would distort the mesh); the others move at most ``thresh`` (the contact
 distance): the harmonic field is bounded by its handle values and the falloff by 1, so no vertex
@@ -39,6 +47,7 @@ class ShiftParams:
     max_shift: float = 0.15  # handles needing a larger move are ignored (m)
     gap: float = 0.001  # handles stop this far outside the other surface (along its face normal), so that
     # touching vertices are not counted as penetrating by a winding-number test (exactly-on-surface = w 0.5)
+    target: str = "gaussians"  # "gaussians": close the mesh gap down to the Gaussians' gap; "zero": to ``gap``
 
 
 @dataclass
@@ -149,6 +158,18 @@ def _cap(disp: np.ndarray, limit: float) -> np.ndarray:
     return disp * np.minimum(1.0, limit / np.maximum(norm, 1e-30))
 
 
+def gaussian_gap_fraction(vertices: np.ndarray, mesh_gap: np.ndarray, own_means: np.ndarray,
+                          other_means: np.ndarray) -> np.ndarray:
+    """(H,) share of each handle's mesh gap to close: ``clip(1 - g / d, 0, 1)`` with ``d`` = ``mesh_gap``
+    (H,) and ``g`` the distance from the handle's nearest own Gaussian (``own_means`` (N,3)) to the
+    nearest Gaussian of the other side (``other_means`` (M,3))."""
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(own_means).query(vertices)[1]
+    g = cKDTree(other_means).query(own_means[nearest])[0]
+    return np.clip(1.0 - g / np.maximum(mesh_gap, 1e-9), 0.0, 1.0)
+
+
 def contact_gaussians(human_means: np.ndarray, object_means: np.ndarray, thresh: float) -> tuple[np.ndarray, np.ndarray]:
     """(Nh,) and (No,) bool: Gaussians of each side within ``thresh`` of the other side's Gaussians."""
     from scipy.spatial import cKDTree
@@ -164,11 +185,15 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
     """Apply the shift.  human_v (Vh,3), human_f (Fh,3), object_v (Vo,3), object_f (Fo,3) world metres;
     human_means (Nh,3), object_means (No,3): posed Gaussian centres (or any surface points)."""
     p = p or ShiftParams()
+    if p.target not in ("gaussians", "zero"):
+        raise ValueError(f"ShiftParams.target must be 'gaussians' or 'zero' (got {p.target!r})")
+    human_means = np.asarray(human_means, np.float64)
+    object_means = np.asarray(object_means, np.float64)
     human_v = np.asarray(human_v, np.float64)
     object_v = np.asarray(object_v, np.float64)
-    ch, co = contact_gaussians(np.asarray(human_means, np.float64), np.asarray(object_means, np.float64), p.thresh)
-    hh = _handles(human_v, np.asarray(human_means, np.float64), ch, p.thresh)
-    oh = _handles(object_v, np.asarray(object_means, np.float64), co, p.thresh)
+    ch, co = contact_gaussians(human_means, object_means, p.thresh)
+    hh = _handles(human_v, human_means, ch, p.thresh)
+    oh = _handles(object_v, object_means, co, p.thresh)
     info: dict = {"contact_gaussians_human": int(ch.sum()), "contact_gaussians_object": int(co.sum())}
 
     new_o = object_v.copy()
@@ -177,7 +202,9 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         ok = dist <= p.max_shift
         info["object_handles_skipped"] = int((~ok).sum())
         oh = oh[ok]
-        disp = _cap(target[ok] - object_v[oh], p.thresh)
+        share = (gaussian_gap_fraction(object_v[oh], dist[ok], object_means, human_means)
+                 if p.target == "gaussians" else np.ones(len(oh)))
+        disp = _cap(share[:, None] * (target[ok] - object_v[oh]), p.thresh)
         new_o = object_v + spread_displacement(object_v, object_f, oh, disp, p.object_radius)
         info["object_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     new_h = human_v.copy()
@@ -186,7 +213,9 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         ok = dist <= p.max_shift
         info["human_handles_skipped"] = int((~ok).sum())
         hh = hh[ok]
-        disp = _cap(p.human_shift * (target[ok] - human_v[hh]), p.thresh)
+        share = (gaussian_gap_fraction(human_v[hh], dist[ok], human_means, object_means)
+                 if p.target == "gaussians" else np.ones(len(hh)))
+        disp = _cap(p.human_shift * share[:, None] * (target[ok] - human_v[hh]), p.thresh)
         new_h = human_v + spread_displacement(human_v, human_f, hh, disp, p.human_radius)
         info["human_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     else:

@@ -32,6 +32,7 @@ class MeshParams:
     object_radius: float = 0.05  # how far the object's local shift reaches (m, along the surface)
     human_radius: float = 0.05  # how far the human's local shift reaches (m)
     human_shift: float = 1.0  # fraction of the remaining gap closed by moving the human (0: object only)
+    shift_target: str = "gaussians"  # gaussians: close the mesh gap down to the Gaussians' gap | zero: glue (paper's words)
     max_shift: float = 0.15  # contact handles that would move farther than this (m) are ignored
     gap: float = 0.001  # contact vertices stop this far (m) outside the other surface (0 = exactly on it)
     max_edge: float = 0.015  # contact-shift: the object mesh is subdivided until no edge is longer (m)
@@ -59,6 +60,8 @@ def _check(p: MeshParams) -> None:
             raise UsageError(f"to-mesh: --{name.replace('_', '-')} must be > 0 (got {getattr(p, name)})")
     if not 0.0 <= p.gap < p.thresh:
         raise UsageError(f"to-mesh: --gap must be in [0, --thresh) (got {p.gap})")
+    if p.shift_target not in ("gaussians", "zero"):
+        raise UsageError(f"to-mesh: --shift-target must be gaussians or zero (got {p.shift_target!r})")
     if not 0.0 <= p.human_shift <= 1.0:
         raise UsageError(f"to-mesh: --human-shift must be in [0, 1] (got {p.human_shift})")
     if not p.max_edge > 0:
@@ -159,7 +162,7 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
             res = contact_consistent_shift(
                 hv, hf, ov, of, h_pts, o_pts,
                 ShiftParams(thresh=p.thresh, object_radius=p.object_radius, human_radius=p.human_radius,
-                            human_shift=p.human_shift, max_shift=p.max_shift, gap=p.gap),
+                            human_shift=p.human_shift, max_shift=p.max_shift, gap=p.gap, target=p.shift_target),
             )
         hv2, ov2 = res.human_vertices, res.object_vertices
         info["shift"] = res.info
@@ -194,7 +197,7 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
 
 STAGE = Stage(
     name="to-mesh",
-    version="3",
+    version="4",
     inputs=("optimize/body.npz", "optimize/object_pose.json"),
     optional_inputs=("optimize/human.ply", "optimize/object.ply", "camera.json"),
     outputs=("mesh/human_mesh.obj", "mesh/object_mesh.obj", "mesh/scene.glb", "mesh/preview.png", "mesh/mesh_info.json"),
