@@ -194,11 +194,27 @@ def test_relation_prior_is_integrated(ws, tmp_path):
     with torch.no_grad():  # move the object 30 cm away from the hand so that "holding" is violated
         loaded.scene.pose.t += torch.tensor([-0.3, 0.0, 0.0])
     weights = LossWeights(rgb=0, mask=0, appr=0, contact=0, collision=0, relation=1.0)
-    loop = Optimization(loaded.scene, loaded.targets, OptimConfig(weights=weights),
-                        extra_terms={"relation": relation_term(cap["relations"], loaded.canon_bounds)})
-    terms, _ = loop.losses(loop.scene.forward(), 0)
-    assert float(terms["relation"].detach()) > 0
-    terms["relation"].backward()
-    assert loop.scene.pose.t.grad.abs().sum() > 0
+    for dof in ("full", "depth"):
+        loop = Optimization(loaded.scene, loaded.targets, OptimConfig(weights=weights),
+                            extra_terms={"relation": relation_term(cap["relations"], loaded.canon_bounds, dof)})
+        loop.opt.zero_grad(set_to_none=True)
+        terms, _ = loop.losses(loop.scene.forward(), 0)
+        assert float(terms["relation"].detach()) > 0
+        terms["relation"].backward()
+        pose, body = loop.scene.pose, loop.scene.params
+        if dof == "full":
+            assert pose.t.grad.abs().sum() > 0 and body.pose.grad.abs().sum() > 0
+        else:  # only the depth along the viewing rays, nothing of the body
+            assert pose.log_depth.grad.abs() > 0
+            assert pose.t.grad is None and pose.rot6d.grad is None and pose.log_s.grad is None
+            assert body.pose.grad is None and body.transl.grad is None
+    # log_depth is invisible in the front view: scaling t and s about the camera keeps the silhouette
+    fwd0 = loop.scene.forward()
+    with torch.no_grad():
+        a0 = loop._render_front(fwd0).group_alpha[1]
+        loop.scene.pose.log_depth += 0.2
+        a1 = loop._render_front(loop.scene.forward()).group_alpha[1]
+        loop.scene.pose.log_depth -= 0.2
+    assert a0.sum() > 10 and (a0 - a1).abs().max() < 0.05
     res, out = _run(ws, tmp_path, backend="none", steps=2, relation="on")
     assert "relation" in (out / "optimize/losses.csv").read_text().splitlines()[0]

@@ -18,6 +18,7 @@ from stages.core.guidance.relations import (
     holding_loss,
     kicking_loss,
     leaning_on_loss,
+    ANGLE_TOL_DEG,
     looking_at_loss,
     lying_on_loss,
     object_box,
@@ -120,7 +121,11 @@ def test_looking_at_head_turned_away_costs_more():
     facing = looking_at_loss(j["head"], head_forward(0), target)
     turned = looking_at_loss(j["head"], head_forward(90), target)
     away = looking_at_loss(j["head"], head_forward(180), target)
-    assert facing < 1e-9 and abs(turned - 1) < 1e-9 and abs(away - 2) < 1e-9
+    c = math.cos(math.radians(ANGLE_TOL_DEG))
+    assert facing < 1e-9 and abs(turned - c) < 1e-6 and abs(away - (1 + c)) < 1e-6
+    # the dead zone: a gaze within the tolerance is satisfied, just outside it is not
+    assert looking_at_loss(j["head"], head_forward(ANGLE_TOL_DEG - 1), target) == 0
+    assert looking_at_loss(j["head"], head_forward(ANGLE_TOL_DEG + 3), target) > 1e-3
 
 
 def test_pointing_at():
@@ -167,6 +172,27 @@ def test_sitting_on_top_surface_and_footprint():
     assert sitting_on_loss(T(0, -0.5, 3.0), seat, UP) > 0.05  # hovering half a metre above
     assert sitting_on_loss(T(0.8, 0.0, 3.0), seat, UP) > 0.1  # beside the seat
     assert sitting_on_loss(T(0, 0.3, 3.0), seat, UP) > 0.01  # sunk into it
+
+
+def test_sitting_on_a_chair_uses_the_seat_not_the_backrest():
+    """A chair's bounding box top is its backrest; with surface points the seat under the hips counts."""
+    g = torch.linspace(-0.22, 0.22, 12, dtype=torch.float64)
+    gx, gz = torch.meshgrid(g, g, indexing="ij")
+    seat = torch.stack([gx.flatten(), torch.full_like(gx.flatten(), 0.05), 3.0 + gz.flatten()], 1)  # y down: 5 cm under
+    gy = torch.linspace(-0.6, 0.05, 12, dtype=torch.float64)
+    bx, by = torch.meshgrid(g, gy, indexing="ij")
+    back = torch.stack([bx.flatten(), by.flatten(), torch.full_like(bx.flatten(), 3.22)], 1)  # backrest up to 60 cm
+    points = torch.cat([seat, back])
+    lo, hi = points.min(0).values, points.max(0).values
+    chair = ObjectBox(0.5 * (lo + hi), 0.5 * (hi - lo), torch.eye(3, dtype=torch.float64))
+    pelvis = T(0, 0, 3.0)
+    assert sitting_on_loss(pelvis, chair, UP) > 0.1  # the box reading: the pelvis is 60 cm under the top
+    assert sitting_on_loss(pelvis, chair, UP, points) < 1e-9
+    assert sitting_on_loss(T(0, -0.5, 3.0), chair, UP, points) > 0.05  # hovering
+    assert sitting_on_loss(T(0.8, 0.0, 3.0), chair, UP, points) > 0.1  # beside it
+    x = T(0.8, 0.0, 3.0).requires_grad_(True)
+    sitting_on_loss(x, chair, UP, points).backward()
+    assert x.grad[0] > 0  # pulled back over the seat
 
 
 def test_standing_lying_riding():

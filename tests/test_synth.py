@@ -255,3 +255,29 @@ def test_every_scenario_labels_match_its_caption(name, body):
     else:
         assert not scene.contact.any()
         assert d.min() > 0.05
+
+
+@pytest.mark.parametrize("name", ["look-at", "point-at"])
+def test_gaze_and_pointing_scenes_satisfy_their_text(name, body):
+    """The GT of "looking at" / "pointing at" scenes satisfies the relation the caption states (the
+    person's gaze / arm is aimed at the placed object), by the relation prior's own definitions."""
+    import torch
+
+    from stages.caption.relation_parser import relations_for_caption
+    from stages.core.guidance import relations as rel
+    from stages.synth.posing import body_axis
+    from stages.synth.scene import generate_scene
+
+    scene = generate_scene(name, seed=0, size=48)
+    with torch.no_grad():
+        out = body.forward(scene.body_params)
+    centre = np.asarray(scene.object_mesh.bounds).mean(0)
+    origin, d = body_axis(body, out, "gaze" if name == "look-at" else "point right")
+    want = centre - origin
+    assert np.degrees(np.arccos(d @ want / np.linalg.norm(want))) < 1.0
+    P = scene.object_pose
+    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in scene.object_canonical.bounds)
+    box = rel.object_box(lo, hi, torch.tensor(P["R"], dtype=torch.float32), torch.tensor(P["t"], dtype=torch.float32),
+                         float(P["s"]))
+    _, terms = rel.total_relation_loss(relations_for_caption(scene.caption), rel.relation_geometry(body, out, box))
+    assert terms and all(float(v) < 1e-6 for v in terms.values()), terms

@@ -30,7 +30,7 @@ from stages.optimize.losses import TERMS, LossWeights, contact_loss, recon_mask,
 from stages.optimize.scene import GROUPS, Scene, SceneForward
 from stages.optimize.views import sample_view
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: object pose has log_depth
 # Extra loss terms (tests, the relation prior): fn(loop, fwd, step) -> scalar tensor, or
 # (scalar tensor, {column: float}) whose floats are logged in the step's row (losses.csv), by name.
 ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]

@@ -1,4 +1,8 @@
-"""Object pose parameters: continuous 6D rotation (Zhou et al. 2019), translation, log-scale.
+"""Object pose parameters: continuous 6D rotation (Zhou et al. 2019), translation, log-scale, and a
+log depth-scale ``log_depth`` (0 at the start): the world pose is ``t_w = e^log_depth t``,
+``s_w = e^(log_s + log_depth)``.  Scaling ``t`` and ``s`` together about the camera centre leaves the
+object's image unchanged, so ``log_depth`` is the one direction the image terms cannot see; the text
+relation prior acts on the object through it alone (stages/optimize/stage.py, ``relation_term``).
 
 ``rotation_6d`` holds the first two *columns* of R; Gram–Schmidt recovers R, so every 6-vector
 (away from degenerate ones) maps to a proper rotation and the map is smooth.
@@ -27,16 +31,19 @@ def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
 
 
 class ObjectPose:
-    """Leaf tensors ``rot6d`` (6,), ``t`` (3,), ``log_s`` () the optimizer updates."""
+    """Leaf tensors ``rot6d`` (6,), ``t`` (3,), ``log_s`` (), ``log_depth`` () the optimizer updates."""
+
+    MAX_LOG_DEPTH = 0.4  # |log_depth| bound (a factor 1.5 along the viewing rays), see project_constraints
 
     def __init__(self, R, t, s):
         R = torch.as_tensor(np.asarray(R, dtype=np.float32))
         self.rot6d = matrix_to_rotation_6d(R).clone()
         self.t = torch.as_tensor(np.asarray(t, dtype=np.float32)).reshape(3).clone()
         self.log_s = torch.tensor(float(np.log(float(s))), dtype=torch.float32)
+        self.log_depth = torch.tensor(0.0, dtype=torch.float32)
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return {"rot6d": self.rot6d, "t": self.t, "log_s": self.log_s}
+        return {"rot6d": self.rot6d, "t": self.t, "log_s": self.log_s, "log_depth": self.log_depth}
 
     def requires_grad_(self, flag: bool = True) -> "ObjectPose":
         for k, v in self.tensors().items():
@@ -46,13 +53,22 @@ class ObjectPose:
     def R(self) -> torch.Tensor:
         return rotation_6d_to_matrix(self.rot6d)
 
+    def world_t(self) -> torch.Tensor:
+        """Translation (3,) of the world pose: ``e^log_depth t``."""
+        return self.t * self.log_depth.exp()
+
     def s(self) -> torch.Tensor:
-        return self.log_s.exp()
+        """Scale of the world pose: ``e^(log_s + log_depth)``."""
+        return (self.log_s + self.log_depth).exp()
+
+    @torch.no_grad()
+    def clamp_(self) -> None:
+        self.log_depth.clamp_(-self.MAX_LOG_DEPTH, self.MAX_LOG_DEPTH)
 
     def numpy(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(R (3, 3), t (3,), s) float64 for pose.json."""
         with torch.no_grad():
-            return (self.R().double().numpy(), self.t.double().numpy(), float(self.s()))
+            return (self.R().double().numpy(), self.world_t().double().numpy(), float(self.s()))
 
 
 def pose_points(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

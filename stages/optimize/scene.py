@@ -2,7 +2,8 @@
 
 Parameter groups (Adam, each with its own learning rate):
 
-* ``object_pose``: 6D rotation, translation, log-scale of the object.
+* ``object_pose``: 6D rotation, translation, log-scale and log depth-scale of the object
+  (stages/optimize/pose.py).
 * ``human_pose``: body pose θ (per-bone axis-angle), global orientation, translation, shape β
   (Anny phenotypes, clamped to the model's bounds after each step).
 * ``gaussians``: human (canonical offsets, rotations, log-scales, opacity logits, colours) and
@@ -36,6 +37,7 @@ class SceneForward:
     R: torch.Tensor
     t: torch.Tensor
     s: torch.Tensor
+    log_depth: torch.Tensor | None = None  # () the pose's depth-scale leaf (t and s include it)
 
     def all_gaussians(self) -> tuple[Gaussians, torch.Tensor]:
         """Human then object Gaussians, and their group ids (N,) (0 = human, 1 = object)."""
@@ -75,7 +77,7 @@ class Scene:
     def groups(self) -> dict[str, list[torch.Tensor]]:
         p = self.params
         return {
-            "object_pose": [self.pose.rot6d, self.pose.t, self.pose.log_s],
+            "object_pose": [self.pose.rot6d, self.pose.t, self.pose.log_s, self.pose.log_depth],
             "human_pose": [p.pose, p.global_orient, p.transl, p.shape],
             "gaussians": [getattr(self.human, k) for k in HUMAN_ATTRS] + [getattr(self.object, k) for k in OBJECT_ATTRS],
         }
@@ -102,7 +104,8 @@ class Scene:
 
     @torch.no_grad()
     def project_constraints(self) -> None:
-        """Keep parameters valid after a step: shape within the model's bounds."""
+        """Keep parameters valid after a step: shape within the model's bounds, |log_depth| bounded."""
+        self.pose.clamp_()
         bounds = getattr(self.body, "shape_bounds", None)
         if bounds is not None:
             self.params.shape.clamp_(bounds[0], bounds[1])
@@ -123,8 +126,8 @@ class Scene:
             human = self._cache["human"]
         else:
             human = self.human.posed(self.params, out)
-        R, t, s = self.pose.R(), self.pose.t, self.pose.s()
-        return SceneForward(out, human, similarity_transform(self.object, R, t, s), R, t, s)
+        R, t, s = self.pose.R(), self.pose.world_t(), self.pose.s()
+        return SceneForward(out, human, similarity_transform(self.object, R, t, s), R, t, s, self.pose.log_depth)
 
     def object_points(self, fwd: SceneForward) -> torch.Tensor:
         """World object points (Q, 3) for collision: posed mesh vertices, else Gaussian centres."""

@@ -93,6 +93,10 @@ class OptimizeParams:
     # init (object within ~5-15 cm) it moved non-contact objects away: mean CD_object 8.7 cm before,
     # 8.4 after with the prior off, 23.3 with it on (w 1, paper lrs).  "auto" = on when relations exist.
     relation: str = "off"  # off | auto | on
+    # what L_relation may move: "depth" (default) = the object only along its viewing rays (the pose's
+    # log_depth, which the image terms cannot see), the body not at all; "full" = every object pose and
+    # body parameter (the first formulation: it dragged objects off their silhouettes, docs/departures.md)
+    relation_dof: str = "depth"
     tau: float = 0.10
     # coarse-to-fine contact τ (m), annealed to tau; None: the paper's fixed τ.  Off by default: on the
     # synthetic scenes (40 steps, 128²) 0.5 m gave no measurable gain (see docs/departures.md).
@@ -158,6 +162,8 @@ def _validate(p: OptimizeParams) -> None:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
     if p.relation not in ("auto", "on", "off"):
         raise UsageError(f"optimize --relation {p.relation}: choose auto, on or off")
+    if p.relation_dof not in ("depth", "full"):
+        raise UsageError(f"optimize --relation-dof {p.relation_dof}: choose depth or full")
     if not p.tau > 0 or (p.tau_start is not None and not p.tau_start > 0) or not 0 <= p.tau_anneal <= 1:
         raise UsageError(f"optimize --tau {p.tau} / --tau-start {p.tau_start} / --tau-anneal {p.tau_anneal}: "
                          "need tau > 0, tau-start > 0 (or none), 0 <= tau-anneal <= 1")
@@ -291,16 +297,33 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
 
 # ---- extra terms ------------------------------------------------------------------------------
 
-def relation_term(relations: list[dict], bounds):
+def relation_term(relations: list[dict], bounds, dof: str = "depth"):
     """The L_relation extra term: returns (total, {"rel_<relation>": unweighted term}) so every
-    applied relation gets its own losses.csv column / losses.png panel."""
+    applied relation gets its own losses.csv column / losses.png panel.
+
+    ``dof="depth"``: the term sees the object scaled about the camera centre by
+    ``e^(log_depth - sg(log_depth))`` (value 1, so the pose is unchanged) with everything else
+    detached: its only gradient is on ``log_depth``, the object's depth along its viewing rays, which
+    the image terms cannot see; the body is detached.  ``dof="full"``: gradients on every pose and
+    body parameter."""
+    import dataclasses
+
     from stages.core.guidance import relations as rel
 
     lo, hi = bounds
 
     def term(loop: Optimization, fwd, step: int):
-        box = rel.object_box(lo, hi, fwd.R, fwd.t, fwd.s)
-        geom = rel.relation_geometry(loop.scene.body, fwd.body, box)
+        points = loop.scene.object_points(fwd)
+        body_out, R, t, s = fwd.body, fwd.R, fwd.t, fwd.s
+        if dof == "depth":
+            ld = fwd.log_depth
+            k = (ld - ld.detach()).exp()
+            R, t, s, points = R.detach(), t.detach() * k, s.detach() * k, points.detach() * k
+            body_out = dataclasses.replace(body_out, **{f.name: getattr(body_out, f.name).detach()
+                                                        for f in dataclasses.fields(body_out)
+                                                        if isinstance(getattr(body_out, f.name), torch.Tensor)})
+        box = rel.object_box(lo, hi, R, t, s)
+        geom = rel.relation_geometry(loop.scene.body, body_out, box, object_points=points)
         total, terms = rel.total_relation_loss(relations, geom)
         return total, {f"rel_{k.replace(' ', '_')}": float(v.detach()) for k, v in terms.items()}
 
@@ -439,7 +462,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}
     if relations:
-        extra["relation"] = relation_term(relations, loaded.canon_bounds)
+        extra["relation"] = relation_term(relations, loaded.canon_bounds, p.relation_dof)
         ctx.log.info("optimize: relation prior (--relation %s, weight %g): %s", p.relation, weights.relation,
                      ", ".join(f"{r['relation']}({'/'.join(r.get('subject') or [])})" for r in relations))
     elif p.relation != "off":
@@ -508,7 +531,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="1",
+    version="2",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

@@ -92,3 +92,51 @@ def solve_pose(
             deltas[b] = Rp.T @ align(rest_dir, d)
         world[b] = Rp @ deltas.get(b, np.eye(3))
     return {bone_labels[b]: R for b, R in deltas.items()}
+
+
+BODY_FRONT = np.array([0.0, 0.0, -1.0])  # the person's front in the body frame (docs/CONTRACTS.md, Body)
+
+
+def body_axis(body, out, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,), unit direction (3,)) of a body axis in ``out`` (a BodyOutput): ``"gaze"`` = the head
+    joint and the head bone's front; ``"point right|left"`` = the shoulder -> index fingertip line.
+    The same definitions as the relation prior (stages.core.guidance.relations.relation_geometry)."""
+    J = out.joints.detach().double().numpy()
+    if what == "gaze":
+        R = out.bone_transforms[body.joint_index("head"), :3, :3].detach().double().numpy()
+        return J[body.joint_index("head")], R @ BODY_FRONT
+    if what in ("point right", "point left"):
+        side = what.split()[1]
+        origin = J[body.joint_index(f"{side}_shoulder")]
+        d = J[body.joint_index(f"{side}_index_fingertip")] - origin
+        return origin, d / np.linalg.norm(d)
+    raise ValueError(f"unknown body axis {what!r}: gaze, point right, point left")
+
+
+def aim_at_point(body, params, bone: str, what: str, target: np.ndarray, iters: int = 6) -> float:
+    """Rotate ``bone`` (in place in ``params.pose``) until :func:`body_axis` ``what`` points at ``target`` (3,)
+    (body frame, zero global orientation).  Returns the remaining angle (degrees).
+
+    ``R_world[b] = R_world[parent] @ delta[b]`` (module doc): turning the bone's world rotation by ``A``
+    is ``delta[b] <- R_world[parent]^T A R_world[parent] delta[b]``; the axis origin moves a little with
+    the bone, hence a few fixed-point iterations."""
+    import torch
+
+    b = body.bone_names.index(bone)
+    parent = int(body.bone_parents[b])
+    target = np.asarray(target, np.float64)
+    for _ in range(iters + 1):
+        with torch.no_grad():
+            out = body.forward(params)
+        origin, d = body_axis(body, out, what)
+        want = target - origin
+        angle = float(np.degrees(np.arccos(np.clip(d @ want / np.linalg.norm(want), -1.0, 1.0))))
+        if angle < 0.05:
+            break
+        Rp = out.bone_transforms[parent, :3, :3].double().numpy() if parent >= 0 else np.eye(3)
+        delta = rotvec_to_matrix(params.pose[b].double().numpy())
+        new = Rp.T @ align(d, want) @ Rp @ delta
+        pose = params.pose.clone()
+        pose[b] = torch.as_tensor(matrix_to_rotvec(new), dtype=pose.dtype)
+        params.pose = pose
+    return angle

@@ -81,6 +81,9 @@ class Scenario:
     sentence: str  # "{obj}" is replaced by the object word
     contact_parts: tuple[str, ...] = ()
     extra_rotations: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    # after placement, turn a bone so that a body axis points at the object's centre (the text says the
+    # person looks / points at it, so the GT must satisfy it): (bone, "gaze" | "point right" | "point left")
+    aim_at_object: tuple[tuple[str, str], ...] = ()
 
     def caption(self, object_word: str) -> dict:
         return {
@@ -186,6 +189,7 @@ SCENARIOS: dict[str, Scenario] = {
             aims=dict(_RELAXED_ARMS),
             extra_rotations={"neck01": (25.0, 30.0, 0.0)},  # look down (+x) and to the right (+y)
             placement=Placement(mode="free", parts=("head",), offset=(-0.55, 0.0, -0.8), on_floor=True),
+            aim_at_object=(("neck01", "gaze"),),
             object_kinds=(
                 ("box", "box", (0.25, 0.25, 0.25), (0.4, 0.35, 0.4)),
                 ("sphere", "ball", (0.2, 0.2, 0.2), (0.3, 0.3, 0.3)),
@@ -198,6 +202,7 @@ SCENARIOS: dict[str, Scenario] = {
             aims={**_RELAXED_ARMS, "right upper arm": mix((1, FORWARD), (0.7, RIGHT), (0.3, DOWN)),
                   "right forearm": mix((1, FORWARD), (0.7, RIGHT), (0.4, DOWN))},
             placement=Placement(mode="free", parts=("right hand",), offset=(-0.6, 0.0, -0.7), on_floor=True),
+            aim_at_object=(("upperarm01.R", "point right"),),
             object_kinds=(
                 ("sphere", "ball", (0.2, 0.2, 0.2), (0.3, 0.3, 0.3)),
                 ("box", "box", (0.25, 0.25, 0.25), (0.35, 0.35, 0.35)),

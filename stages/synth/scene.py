@@ -184,6 +184,15 @@ def generate_scene(
     spec = ObjectSpec(kind, obj_size)
     obj_local = build(spec)
     placed, obj_local = place_object(obj_local, verts_b, parts, sc.placement)
+    if sc.aim_at_object:  # the person looks / points at the placed object (the caption says so)
+        from stages.synth.posing import aim_at_point
+
+        centre = np.asarray(placed.mesh.bounds, np.float64).mean(0)
+        for bone, what in sc.aim_at_object:
+            aim_at_point(body, params, bone, what, centre)
+        with torch.no_grad():
+            out_b = body.forward(params)
+        verts_b = out_b.vertices.double().numpy()
     obj_texture = random_texture(rng)
 
     # --- camera, world transform

@@ -38,6 +38,8 @@ def register(app: typer.Typer) -> None:
                                                         "(default: --lr-object-pose)"),
         relation: str = typer.Option("off", "--relation", help="off | auto | on: text relation prior from caption.json "
                                      "(auto: on when the caption has relations, parsed on the fly if needed)"),
+        relation_dof: str = typer.Option("depth", "--relation-dof",
+                                         help="what L_relation moves: depth (the object along its viewing rays only) | full"),
         tau: float = typer.Option(0.10, "--tau", help="contact threshold τ (m; paper 0.10), the final one with --tau-start"),
         tau_start: float = typer.Option(None, "--tau-start", help="coarse-to-fine: initial contact τ (m), annealed to "
                                         "--tau (default: off, the paper's fixed τ)"),
@@ -67,7 +69,7 @@ def register(app: typer.Typer) -> None:
             backend=guidance, sd_model=sd_model, clip_model=None if clip is None else str(clip), steps=steps,
             lr_object_pose=lr_object_pose, lr_human_pose=lr_human_pose, lr_gaussians=lr_gaussians, lr_decay=lr_decay,
             paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
-            w_collision=w_collision, w_relation=w_relation, relation=relation,
+            w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
             tau_start=tau_start, tau_anneal=tau_anneal,
             guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,

@@ -9,13 +9,16 @@ person (``forward = left x up``), origin at the pelvis.  The object is an orient
 (:class:`ObjectBox`: centre (3,), half extents (3,), rotation (3,3) whose columns are the box axes
 in world) — :func:`object_box` builds it from the canonical mesh bounds and the pose (R, t, s).
 
-Every term returns a scalar tensor >= 0, 0 when the relation holds; cosine terms are in [0, 2],
-distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a caption.json
+Every term returns a scalar tensor >= 0, 0 when the relation holds; direction terms are
+``relu(cos(tol) - cos)`` in [0, 2) with a dead zone of ``ANGLE_TOL_DEG`` (a gaze or a pointing arm
+within 10 degrees of the object satisfies the text: eyes turn in the head, fingers bend, and a
+satisfied relation must not keep pushing), distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a caption.json
 ``relations`` entry) to its term; :func:`total_relation_loss` sums ``weight * confidence * term``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -99,21 +102,24 @@ def _reduce(values: Tensor, mode: str) -> Tensor:
     return values.mean()
 
 
-def _direction_loss(origin: Tensor, axis: Tensor, target: Tensor) -> Tensor:
-    """1 - cos(axis, target - origin) (scalar, in [0, 2])."""
-    return 1.0 - F.cosine_similarity(axis, target - origin, dim=-1, eps=EPS)
+ANGLE_TOL_DEG = 10.0  # direction terms are 0 within this angle
+
+
+def _direction_loss(origin: Tensor, axis: Tensor, target: Tensor, tol_deg: float = ANGLE_TOL_DEG) -> Tensor:
+    """``relu(cos(tol) - cos(axis, target - origin))`` (in [0, 2)); 0 within ``tol_deg`` of the target."""
+    cos = F.cosine_similarity(axis, target - origin, dim=-1, eps=EPS)
+    return F.relu(math.cos(math.radians(tol_deg)) - cos)
 
 
 # ----------------------------------------------------------------------------- per-relation terms
-def looking_at_loss(head: Tensor, head_forward: Tensor, target: Tensor) -> Tensor:
-    """Head forward axis (3,) toward the object centre: 1 - cos; 0 facing it, 1 at 90 degrees, 2 facing away."""
-    return _direction_loss(head, head_forward, target)
+def looking_at_loss(head: Tensor, head_forward: Tensor, target: Tensor, tol_deg: float = ANGLE_TOL_DEG) -> Tensor:
+    """Head forward axis (3,) toward the object centre: 0 within ``tol_deg``, ~1 at 90 degrees, ~2 facing away."""
+    return _direction_loss(head, head_forward, target, tol_deg)
 
 
 def pointing_at_loss(shoulders: Tensor, fingertips: Tensor, target: Tensor, mode: str = "any") -> Tensor:
     """Shoulder -> index-tip direction toward the object: ``shoulders``/``fingertips`` (S,3), 1 - cos per side."""
-    arm = fingertips - shoulders
-    per_side = 1.0 - F.cosine_similarity(arm, target.expand_as(shoulders) - shoulders, dim=-1, eps=EPS)
+    per_side = _direction_loss(shoulders, fingertips - shoulders, target.expand_as(shoulders))
     return _reduce(per_side, mode)
 
 
@@ -122,7 +128,7 @@ def distance_band_loss(points: Tensor, box: ObjectBox, lo: float, hi: float, mod
     return _reduce(_band(box_sdf(points, box), lo, hi), mode)
 
 
-REACH_BAND = (0.0, 0.15)  # hand within 15 cm of the surface: reaching / grabbing
+REACH_BAND = (0.0, 0.25)  # hand within 25 cm of the surface: reaching toward it (the synthetic scenes: 10-20 cm)
 HOLD_BAND = (0.0, 0.03)  # touching
 CATCH_BAND = (0.02, 0.30)  # about to catch: close but not necessarily touching
 THROW_BAND = (0.0, 0.45)
@@ -167,8 +173,34 @@ def _over_top(points: Tensor, box: ObjectBox, up: Tensor, lo: float, hi: float) 
     return _band(h, lo, hi) + F.relu(spread - box.footprint_radius(up)) ** 2
 
 
-def sitting_on_loss(pelvis: Tensor, box: ObjectBox, up: Tensor) -> Tensor:
-    """Pelvis joint 0-20 cm above the object's top surface and over its footprint (hips on it)."""
+SEAT_RADIUS = 0.15  # object points this close (horizontally) to the pelvis make up the seat under it
+
+
+def seat_height(pelvis: Tensor, points: Tensor, up: Tensor, radius: float = SEAT_RADIUS) -> Tensor | None:
+    """Height (along ``up``) of the highest object point (P,3) within ``radius`` horizontally of the
+    pelvis (3,), or None when no point is that close: the surface the hips rest on, which for a
+    chair is the seat, not its bounding box's top (the backrest)."""
+    rel = points - pelvis
+    h = rel @ up
+    horizontal = safe_norm(rel - h[:, None] * up)
+    near = horizontal < radius
+    if not bool(near.any()):
+        return None
+    return (points[near] @ up).max()
+
+
+def sitting_on_loss(pelvis: Tensor, box: ObjectBox, up: Tensor, points: Tensor | None = None) -> Tensor:
+    """Pelvis joint 0-20 cm above the surface under it and over the object (hips on it).
+
+    With object ``points`` (P,3) the surface is :func:`seat_height`'s (a pelvis beside the object is
+    pulled over it by its horizontal distance beyond ``SEAT_RADIUS``); without, the box's top."""
+    if points is not None and len(points):
+        seat = seat_height(pelvis, points, up)
+        if seat is not None:
+            return _band(pelvis @ up - seat, 0.0, 0.20)
+        rel = points - pelvis
+        horizontal = safe_norm(rel - (rel @ up)[:, None] * up)
+        return (horizontal.min() - SEAT_RADIUS) ** 2 + _band(pelvis @ up - (points @ up).max(), 0.0, 0.20)
     return _over_top(pelvis[None], box, up, 0.0, 0.20).sum()
 
 
@@ -189,9 +221,9 @@ def leaning_on_loss(points: Tensor, box: ObjectBox, mode: str = "any") -> Tensor
     return distance_band_loss(points, box, *LEAN_BAND, mode=mode)
 
 
-def riding_loss(pelvis: Tensor, knees: Tensor, box: ObjectBox, up: Tensor) -> Tensor:
+def riding_loss(pelvis: Tensor, knees: Tensor, box: ObjectBox, up: Tensor, points: Tensor | None = None) -> Tensor:
     """Sitting on it, knees (2,3) within 20 cm of its surface (astride)."""
-    return sitting_on_loss(pelvis, box, up) + distance_band_loss(knees, box, 0.0, 0.20, mode="all")
+    return sitting_on_loss(pelvis, box, up, points) + distance_band_loss(knees, box, 0.0, 0.20, mode="all")
 
 
 def spatial_loss(relation: str, origin: Tensor, frame_R: Tensor, box: ObjectBox, inverse: bool = False,
@@ -238,6 +270,7 @@ class RelationGeometry:
     up: Tensor
     part_points: dict[str, Tensor] = field(default_factory=dict)
     part_source: Callable[[str], Tensor] | None = None  # vocabulary part -> (P,3), called on demand
+    object_points: Tensor | None = None
 
     def frame(self) -> tuple[Tensor, Tensor]:
         j = self.joints
@@ -315,11 +348,11 @@ def relation_loss(relation: dict, geom: RelationGeometry) -> Tensor:
             return catching_loss(pts, box, R, origin, mode)
         return throwing_loss(pts, box, R, origin, mode)
     if name == "sitting on":
-        return sitting_on_loss(j["pelvis"], box, up)
+        return sitting_on_loss(j["pelvis"], box, up, geom.object_points)
     if name == "lying on":
         return lying_on_loss(j["pelvis"], j["neck"], box, up)
     if name == "riding":
-        return riding_loss(j["pelvis"], torch.stack([j["left_knee"], j["right_knee"]]), box, up)
+        return riding_loss(j["pelvis"], torch.stack([j["left_knee"], j["right_knee"]]), box, up, geom.object_points)
     if name in ("next to", "in front of", "behind", "above", "below"):
         origin, R = geom.frame()
         return spatial_loss(name, origin, R, box, inverse=bool(relation.get("inverse", False)))
@@ -349,7 +382,8 @@ SURFACE_PARTS = tuple(p for p in PARTS if not p.endswith(("hand", "foot")))  # t
 BODY_FRONT = (0.0, 0.0, -1.0)  # the person's front in the canonical body frame (docs/CONTRACTS.md, Body)
 
 
-def relation_geometry(body, out, box: ObjectBox, up: Tensor | None = None) -> RelationGeometry:
+def relation_geometry(body, out, box: ObjectBox, up: Tensor | None = None,
+                      object_points: Tensor | None = None) -> RelationGeometry:
     """Gather a :class:`RelationGeometry` from a posed body (``stages.core.body`` model and its
     ``BodyOutput``), differentiable w.r.t. the body params through ``out``.
 
@@ -365,4 +399,5 @@ def relation_geometry(body, out, box: ObjectBox, up: Tensor | None = None) -> Re
     if up is None:
         up = torch.tensor((0.0, -1.0, 0.0), dtype=head_R.dtype, device=head_R.device)
     return RelationGeometry(joints=joints, head_forward=head_R @ front, box=box, up=up,
-                            part_source=lambda part: out.vertices[body.part_vertices(part)])
+                            part_source=lambda part: out.vertices[body.part_vertices(part)],
+                            object_points=object_points)
