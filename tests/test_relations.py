@@ -10,6 +10,7 @@ import torch
 
 from stages.caption.relation_parser import RELATIONS, SPEC_BY_NAME
 from stages.core.guidance.relations import (
+    ANGLE_TOL_DEG,
     ObjectBox,
     RelationGeometry,
     body_frame,
@@ -18,7 +19,6 @@ from stages.core.guidance.relations import (
     holding_loss,
     kicking_loss,
     leaning_on_loss,
-    ANGLE_TOL_DEG,
     looking_at_loss,
     lying_on_loss,
     object_box,
