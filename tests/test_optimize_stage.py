@@ -218,3 +218,22 @@ def test_relation_prior_is_integrated(ws, tmp_path):
     assert a0.sum() > 10 and (a0 - a1).abs().max() < 0.05
     res, out = _run(ws, tmp_path, backend="none", steps=2, relation="on")
     assert "relation" in (out / "optimize/losses.csv").read_text().splitlines()[0]
+
+
+def test_image_terms_leave_the_depth_scale_alone(ws):
+    """log_depth is the direction the image cannot see: the front-view terms give it no gradient (Adam
+    would turn their filter-level residue into full-size steps along the viewing rays)."""
+    from stages.optimize.loop import OptimConfig, Optimization
+    from stages.optimize.losses import LossWeights
+    from stages.optimize.stage import OptimizeParams, load_inputs
+
+    ctx = StageContext(ws=ws, out=ws / "unused", stage="optimize")
+    loaded = load_inputs(ctx, OptimizeParams(), SIZE)
+    with torch.no_grad():
+        loaded.scene.pose.t += torch.tensor([0.05, 0.0, 0.0])  # something for the image terms to fix
+    weights = LossWeights(rgb=1, mask=1, appr=0, contact=0, collision=0, relation=0)
+    loop = Optimization(loaded.scene, loaded.targets, OptimConfig(steps=3, weights=weights))
+    t0 = loop.scene.pose.t.detach().clone()
+    loop.run()
+    assert float(loop.scene.pose.log_depth) == 0.0
+    assert (loop.scene.pose.t.detach() - t0).abs().max() > 0

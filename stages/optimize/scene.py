@@ -29,7 +29,12 @@ OBJECT_ATTRS = ("means", "quats", "log_scales", "opacity_logits", "rgb")
 
 @dataclass
 class SceneForward:
-    """One evaluation: body output, posed human / object Gaussians and object pose (R, t, s)."""
+    """One evaluation: body output, posed human / object Gaussians and object pose (R, t, s).
+
+    ``image_object``: the object Gaussians the renders use, posed with ``log_depth`` detached (same
+    values as ``object``).  The image is invariant to ``log_depth`` up to the renderer's filters, and
+    Adam would blow those tiny gradients up to full-size steps along the viewing rays; so only the
+    3D terms (contact, collision, the relation prior) move the object's depth through it."""
 
     body: BodyOutput
     human: Gaussians
@@ -38,12 +43,15 @@ class SceneForward:
     t: torch.Tensor
     s: torch.Tensor
     log_depth: torch.Tensor | None = None  # () the pose's depth-scale leaf (t and s include it)
+    image_object: Gaussians | None = None
 
     def all_gaussians(self) -> tuple[Gaussians, torch.Tensor]:
-        """Human then object Gaussians, and their group ids (N,) (0 = human, 1 = object)."""
+        """Human then object Gaussians (the render's: ``image_object``), and their group ids (N,)
+        (0 = human, 1 = object)."""
+        obj = self.object if self.image_object is None else self.image_object
         groups = torch.cat([torch.zeros(len(self.human), dtype=torch.long),
-                            torch.ones(len(self.object), dtype=torch.long)]).to(self.human.device)
-        return Gaussians.cat([self.human, self.object]), groups
+                            torch.ones(len(obj), dtype=torch.long)]).to(self.human.device)
+        return Gaussians.cat([self.human, obj]), groups
 
 
 class Scene:
@@ -127,7 +135,10 @@ class Scene:
         else:
             human = self.human.posed(self.params, out)
         R, t, s = self.pose.R(), self.pose.world_t(), self.pose.s()
-        return SceneForward(out, human, similarity_transform(self.object, R, t, s), R, t, s, self.pose.log_depth)
+        k = self.pose.log_depth.detach().exp()
+        image_object = similarity_transform(self.object, R, self.pose.t * k, self.pose.log_s.exp() * k)
+        return SceneForward(out, human, similarity_transform(self.object, R, t, s), R, t, s, self.pose.log_depth,
+                            image_object)
 
     def object_points(self, fwd: SceneForward) -> torch.Tensor:
         """World object points (Q, 3) for collision: posed mesh vertices, else Gaussian centres."""
