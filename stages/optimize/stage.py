@@ -531,7 +531,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="2",
+    version="3",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
