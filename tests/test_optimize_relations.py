@@ -57,7 +57,10 @@ def test_relation_default_is_off_and_auto_parses_relations_on_the_fly(ws, tmp_pa
 
     assert OptimizeParams().relation == "off"
     cap = json.loads((ws / "caption.json").read_text())
-    assert "relations" not in cap and "holding" in cap["holistic"]
+    assert "relations" not in cap and "holding" in cap["holistic"] and cap["contact"]
+    res, rows = _run(ws, tmp_path, relation="auto")  # contact parts given: holding is L_contact's
+    assert res.info["relations"] == [] and res.info["relations_left_to_contact"] == ["holding"]
+    _caption(ws, contact=[])  # no contact parts: the prior applies it
     res, rows = _run(ws, tmp_path, relation="auto")
     applied = [r["relation"] for r in res.info["relations"]]
     assert applied == ["holding"]
@@ -70,17 +73,33 @@ def test_relation_default_is_off_and_auto_parses_relations_on_the_fly(ws, tmp_pa
 
 
 def test_relation_prior_moves_a_far_object_toward_the_hand(ws, tmp_path):
-    """Object 40 cm off: with the prior on the holding term is > 0 and shrinks."""
+    """Object 40 cm off sideways: with the prior on (--relation-dof full) the holding term is > 0 and shrinks."""
     from stages.object.pose import load_object_pose, save_object_pose
 
+    _caption(ws, contact=[])
     R, t, s = load_object_pose(ws / "object/pose.json")
     t = t.copy()
     t[0] -= 0.4
     save_object_pose(ws / "object/pose.json", R, t, s, source="test")
     _, rows = _run(ws, tmp_path, steps=4, w_rgb=0, w_mask=0, w_contact=0, w_collision=0, lr_gaussians=0,
-                   lr_human_pose=0)
+                   lr_human_pose=0, relation_dof="full")
     first, last = float(rows[0]["rel_holding"]), float(rows[-1]["rel_holding"])
     assert first > 0 and last < first
+
+
+def test_depth_only_relation_prior_pulls_the_object_back_along_its_ray(ws, tmp_path):
+    """Object pushed 30% farther along its viewing rays (same image): --relation-dof depth (default)
+    brings it back toward the hand through log_depth alone."""
+    from stages.object.pose import load_object_pose, save_object_pose
+
+    _caption(ws, contact=[])
+    R, t, s = load_object_pose(ws / "object/pose.json")
+    save_object_pose(ws / "object/pose.json", R, 1.3 * t, 1.3 * s, source="test")
+    res, rows = _run(ws, tmp_path, steps=6, w_contact=0, w_collision=0, lr_gaussians=0, lr_human_pose=0)
+    first, last = float(rows[0]["rel_holding"]), float(rows[-1]["rel_holding"])
+    assert res.info["relation_dof"] == "depth" and first > 0 and last < first
+    R2, t2, s2 = load_object_pose(tmp_path / "out/optimize/object_pose.json")
+    assert (t2 @ t) / (t @ t) < 1.3 and s2 < 1.3 * s  # moved back toward the camera, scale along with it
 
 
 def test_relation_off_and_captions_without_relations(ws, tmp_path):
@@ -95,6 +114,7 @@ def test_relation_off_and_captions_without_relations(ws, tmp_path):
 def test_description_only_caption_is_parsed(ws, tmp_path):
     cap = json.loads((ws / "caption.json").read_text())
     cap["description"] = cap.pop("holistic")
+    cap["contact"] = []
     (ws / "caption.json").write_text(json.dumps(cap))
     res, _ = _run(ws, tmp_path)
     assert [r["relation"] for r in res.info["relations"]] == ["holding"]

@@ -237,3 +237,12 @@ def test_image_terms_leave_the_depth_scale_alone(ws):
     loop.run()
     assert float(loop.scene.pose.log_depth) == 0.0
     assert (loop.scene.pose.t.detach() - t0).abs().max() > 0
+
+
+def test_contact_relations_are_left_to_the_contact_term():
+    from stages.optimize.stage import split_contact_relations
+
+    rels = [{"relation": "holding", "subject": ["right hand"]}, {"relation": "looking at", "subject": ["head"]}]
+    kept, by_contact = split_contact_relations(rels, has_contact=True)
+    assert [r["relation"] for r in kept] == ["looking at"] and [r["relation"] for r in by_contact] == ["holding"]
+    assert split_contact_relations(rels, has_contact=False) == (rels, [])

@@ -290,3 +290,19 @@ def test_gradient_descent_satisfies_sitting_and_looking():
     a = yaw.detach()
     fwd = torch.stack([-torch.sin(a), torch.zeros((), dtype=torch.float64), -torch.cos(a)])
     assert looking_at_loss(head, fwd, target) < 1e-3
+
+
+def test_band_terms_are_robust_to_a_far_part():
+    """A part far outside its band (a flipped limb) pulls less than a moderately wrong one."""
+    from stages.core.guidance.relations import ROBUST_M, distance_band_loss
+
+    ball = box((0.0, 0.0, 3.0), half=(0.1, 0.1, 0.1))
+    grads = {}
+    for v in (0.05, ROBUST_M / math.sqrt(3), 0.6):
+        x = T(0.1 + 0.30 + v, 0.0, 3.0).requires_grad_(True)  # v beyond the 30 cm band
+        loss = distance_band_loss(x[None], ball, 0.0, 0.30)
+        loss.backward()
+        grads[v] = float(x.grad.norm())
+        assert float(loss) <= ROBUST_M**2
+    assert grads[0.6] < 0.25 * grads[ROBUST_M / math.sqrt(3)]
+    assert grads[0.05] > 0

@@ -62,4 +62,4 @@ def test_carrying_on_the_shoulder_uses_the_skin(body):
     floating = ObjectBox(top + torch.tensor([0.0, -0.4, 0.0]), torch.full((3,), 0.1))
     rel = {"relation": "carrying", "subject": ["right shoulder"], "mode": "all"}
     assert relation_loss(rel, relation_geometry(body, out, on_shoulder)) < 1e-4
-    assert relation_loss(rel, relation_geometry(body, out, floating)) > 0.05
+    assert relation_loss(rel, relation_geometry(body, out, floating)) > 0.01  # robust: a 30 cm float costs ~ROBUST_M^2

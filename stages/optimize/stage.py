@@ -330,6 +330,21 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth"):
     return term
 
 
+# relations that are contact: with contact parts in the caption, L_contact (the paper's term, robust through
+# its τ) already enforces them; on the synthetic benchmark adding them as L_relation moved contact objects
+# after mis-fitted limbs (mean contact CD_object 14.0 -> 16.2 cm, docs/departures.md)
+CONTACT_RELATIONS = ("holding", "carrying", "sitting on", "lying on", "leaning on", "standing on", "riding",
+                     "kicking")
+
+
+def split_contact_relations(relations: list[dict], has_contact: bool) -> tuple[list[dict], list[dict]]:
+    """(applied, left to L_contact): with contact parts, the contact relations are L_contact's."""
+    if not has_contact:
+        return list(relations), []
+    keep = [r for r in relations if r.get("relation") not in CONTACT_RELATIONS]
+    return keep, [r for r in relations if r.get("relation") in CONTACT_RELATIONS]
+
+
 def applied_relations(caption: dict, mode: str) -> list[dict]:
     """The relations L_relation uses: caption.json's ``relations`` or, when it has none, those
     parsed on the fly from ``holistic``/``description`` (rules); [] with ``--relation off``.
@@ -452,7 +467,10 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                              guidance_scale=p.guidance_scale, t_range=(p.t_min, p.t_max), grad_clip=p.grad_clip)
     has_contact = bool(loaded.targets.contact_parts)
     lrs = effective_lrs(p, contact=has_contact)
-    relations = applied_relations(loaded.caption, p.relation)
+    relations, by_contact = split_contact_relations(applied_relations(loaded.caption, p.relation), has_contact)
+    if by_contact:
+        ctx.log.info("optimize: relation prior: %s left to L_contact (the caption names contact parts)",
+                     ", ".join(r["relation"] for r in by_contact))
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
@@ -517,6 +535,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     info = {"steps": p.steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
             "relations": [{k: r.get(k) for k in ("relation", "subject", "weight", "confidence", "inverse")}
                           for r in relations],
+            "relations_left_to_contact": [r["relation"] for r in by_contact], "relation_dof": p.relation_dof,
             "relation_weight": weights.relation,
             "contact_tau": {"start": p.tau_start, "final": p.tau, "anneal": p.tau_anneal},
             "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
@@ -531,7 +550,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="3",
+    version="4",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

@@ -123,9 +123,21 @@ def pointing_at_loss(shoulders: Tensor, fingertips: Tensor, target: Tensor, mode
     return _reduce(per_side, mode)
 
 
+ROBUST_M = 0.15  # band violations of a body part much beyond this are more likely a mis-fitted limb than a wrong object
+
+
+def robust(sq: Tensor, scale: float = ROBUST_M) -> Tensor:
+    """Geman-McClure of a squared violation ``sq`` = v^2 (m^2): ``v^2 / (1 + v^2 / scale^2)``, ~v^2 for
+    small v, at most ``scale^2``; its pull fades for v >> scale.  A keypoint fit can flip a limb's depth
+    (the image cannot tell toward from away), leaving a hand decimetres from where the text puts it;
+    a squared term would then drag the object after the wrong hand."""
+    return sq / (1.0 + sq / scale**2)
+
+
 def distance_band_loss(points: Tensor, box: ObjectBox, lo: float, hi: float, mode: str = "any") -> Tensor:
-    """Surface distance of ``points`` (S,3) to the object kept in [lo, hi] metres (squared violation)."""
-    return _reduce(_band(box_sdf(points, box), lo, hi), mode)
+    """Surface distance of ``points`` (S,3) to the object kept in [lo, hi] metres (:func:`robust`
+    squared violation per part, then ``mode``)."""
+    return _reduce(robust(_band(box_sdf(points, box), lo, hi)), mode)
 
 
 REACH_BAND = (0.0, 0.25)  # hand within 25 cm of the surface: reaching toward it (the synthetic scenes: 10-20 cm)
