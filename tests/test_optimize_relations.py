@@ -67,7 +67,8 @@ def test_relation_default_is_off_and_auto_parses_relations_on_the_fly(ws, tmp_pa
     assert "rel_holding" in rows[0] and "relation" in rows[0]
     # the logged total relation term is the weighted sum of the per-relation columns
     for row in rows:
-        assert float(row["relation"]) == pytest.approx(float(row["rel_holding"]), rel=1e-4, abs=1e-9)
+        expected = float(row["rel_holding"]) + OptimizeParams().relation_depth_prior * float(row["rel_depth_prior"])
+        assert float(row["relation"]) == pytest.approx(expected, rel=1e-4, abs=1e-9)
     info = json.loads((tmp_path / "out/optimize/info.json").read_text())
     assert [r["relation"] for r in info["relations"]] == ["holding"]
 

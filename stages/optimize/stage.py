@@ -97,6 +97,11 @@ class OptimizeParams:
     # log_depth, which the image terms cannot see), the body not at all; "full" = every object pose and
     # body parameter (the first formulation: it dragged objects off their silhouettes, docs/departures.md)
     relation_dof: str = "depth"
+    # with relation_dof "depth": L_relation also gets relation_depth_prior * log_depth^2, the init depth's
+    # own evidence (init-object's depth cues).  Adam moves a parameter at its full rate whatever the size
+    # of a consistent gradient, so without a counter-term a weak pull (one mis-fitted hand) slides the
+    # object along its rays to the end of the log_depth bound.  0 disables it.
+    relation_depth_prior: float = 0.1
     tau: float = 0.10
     # coarse-to-fine contact τ (m), annealed to tau; None: the paper's fixed τ.  Off by default: on the
     # synthetic scenes (40 steps, 128²) 0.5 m gave no measurable gain (see docs/departures.md).
@@ -162,6 +167,8 @@ def _validate(p: OptimizeParams) -> None:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
     if p.relation not in ("auto", "on", "off"):
         raise UsageError(f"optimize --relation {p.relation}: choose auto, on or off")
+    if p.relation_depth_prior < 0:
+        raise UsageError(f"optimize --relation-depth-prior must be >= 0 (got {p.relation_depth_prior})")
     if p.relation_dof not in ("depth", "full"):
         raise UsageError(f"optimize --relation-dof {p.relation_dof}: choose depth or full")
     if not p.tau > 0 or (p.tau_start is not None and not p.tau_start > 0) or not 0 <= p.tau_anneal <= 1:
@@ -297,15 +304,15 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
 
 # ---- extra terms ------------------------------------------------------------------------------
 
-def relation_term(relations: list[dict], bounds, dof: str = "depth"):
+def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior: float = 0.0):
     """The L_relation extra term: returns (total, {"rel_<relation>": unweighted term}) so every
     applied relation gets its own losses.csv column / losses.png panel.
 
     ``dof="depth"``: the term sees the object scaled about the camera centre by
     ``e^(log_depth - sg(log_depth))`` (value 1, so the pose is unchanged) with everything else
     detached: its only gradient is on ``log_depth``, the object's depth along its viewing rays, which
-    the image terms cannot see; the body is detached.  ``dof="full"``: gradients on every pose and
-    body parameter."""
+    the image terms cannot see; the body is detached; ``depth_prior * log_depth^2`` is added (logged as
+    ``rel_depth_prior``).  ``dof="full"``: gradients on every pose and body parameter."""
     import dataclasses
 
     from stages.core.guidance import relations as rel
@@ -325,6 +332,9 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth"):
         box = rel.object_box(lo, hi, R, t, s)
         geom = rel.relation_geometry(loop.scene.body, body_out, box, object_points=points)
         total, terms = rel.total_relation_loss(relations, geom)
+        if dof == "depth" and depth_prior > 0:
+            terms["depth prior"] = fwd.log_depth ** 2
+            total = total + depth_prior * terms["depth prior"]
         return total, {f"rel_{k.replace(' ', '_')}": float(v.detach()) for k, v in terms.items()}
 
     return term
@@ -480,7 +490,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}
     if relations:
-        extra["relation"] = relation_term(relations, loaded.canon_bounds, p.relation_dof)
+        extra["relation"] = relation_term(relations, loaded.canon_bounds, p.relation_dof, p.relation_depth_prior)
         ctx.log.info("optimize: relation prior (--relation %s, weight %g): %s", p.relation, weights.relation,
                      ", ".join(f"{r['relation']}({'/'.join(r.get('subject') or [])})" for r in relations))
     elif p.relation != "off":
@@ -550,7 +560,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="4",
+    version="5",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

@@ -40,6 +40,8 @@ def register(app: typer.Typer) -> None:
                                      "(auto: on when the caption has relations, parsed on the fly if needed)"),
         relation_dof: str = typer.Option("depth", "--relation-dof",
                                          help="what L_relation moves: depth (the object along its viewing rays only) | full"),
+        relation_depth_prior: float = typer.Option(0.1, "--relation-depth-prior",
+                                                   help="weight of log_depth^2 in L_relation (keeps the init depth unless the text disagrees clearly)"),
         tau: float = typer.Option(0.10, "--tau", help="contact threshold τ (m; paper 0.10), the final one with --tau-start"),
         tau_start: float = typer.Option(None, "--tau-start", help="coarse-to-fine: initial contact τ (m), annealed to "
                                         "--tau (default: off, the paper's fixed τ)"),
@@ -69,7 +71,7 @@ def register(app: typer.Typer) -> None:
             backend=guidance, sd_model=sd_model, clip_model=None if clip is None else str(clip), steps=steps,
             lr_object_pose=lr_object_pose, lr_human_pose=lr_human_pose, lr_gaussians=lr_gaussians, lr_decay=lr_decay,
             paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
-            w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof,
+            w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof, relation_depth_prior=relation_depth_prior,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
             tau_start=tau_start, tau_anneal=tau_anneal,
             guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
