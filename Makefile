@@ -50,8 +50,11 @@ bench: bench-render  ## run the benchmarks (prints tables)
 bench-render: $(STAMP)  ## renderer speed/memory table (torch vs cpu backend)
 	$(PY) bench/render.py
 
-bench-hoi: $(STAMP)  ## synthetic HOI benchmark (Table 1 style), regenerates docs/results
-	$(PY) bench/hoi.py
+HOI_ARGS ?= --scenes 12 --size 256 --steps 80
+
+bench-hoi: $(STAMP)  ## synthetic HOI benchmark (Table 1 style) + relation-prior ablation, regenerates docs/results*, docs/relation_prior*
+	$(PY) bench/hoi.py $(HOI_ARGS)
+	$(PY) bench/relation_prior.py $(HOI_ARGS)
 
 lint: $(STAMP)  ## ruff
 	$(VENV)/bin/ruff check tehor_cli stages tests bench

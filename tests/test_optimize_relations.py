@@ -52,10 +52,10 @@ def _caption(ws, **changes):
     return cap
 
 
-def test_relation_default_is_off_and_auto_parses_relations_on_the_fly(ws, tmp_path):
+def test_relation_default_is_auto_and_parses_relations_on_the_fly(ws, tmp_path):
     from stages.optimize.stage import OptimizeParams
 
-    assert OptimizeParams().relation == "off"
+    assert OptimizeParams().relation == "auto"
     cap = json.loads((ws / "caption.json").read_text())
     assert "relations" not in cap and "holding" in cap["holistic"] and cap["contact"]
     res, rows = _run(ws, tmp_path, relation="auto")  # contact parts given: holding is L_contact's

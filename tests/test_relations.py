@@ -136,7 +136,7 @@ def test_pointing_at():
     right_arm_out = torch.stack([j["left_index_tip"], j["right_shoulder"] + T(-0.6, 0, 0)])
     assert pointing_at_loss(shoulders, right_arm_out, target) < 1e-9
     assert pointing_at_loss(shoulders, arm_down, target) > 0.5
-    assert pointing_at_loss(shoulders, right_arm_out, target, mode="all") > 0.5  # the left arm still hangs
+    assert pointing_at_loss(shoulders, right_arm_out, target, mode="all") > 0.02  # the left arm still hangs (damped)
 
 
 def test_hand_distance_bands():

@@ -3,11 +3,10 @@
 Reads the init stages' files, optimizes body pose/shape, object pose (6D rotation, translation,
 log-scale) and both Gaussian sets for N steps with
 L = w_rgb L_rgb + w_mask L_mask + w_appr L_appr + w_contact L_contact + w_coll L_collision
-(+ w_rel L_relation, the text relation prior, off by default (see ``OptimizeParams.relation``):
-``--relation auto`` applies it whenever the caption has relations, parsed on the fly when
-caption.json lists none; weight ``w_relation`` for
-captions without contact parts, ``w_relation_contact`` (0.1) for contact captions, where L_contact
-already ties the object to the body), and writes ``optimize/``: posed ``human.ply``,
+(+ w_rel L_relation, the text relation prior: ``--relation auto`` (default) applies it whenever the
+caption has relations, parsed on the fly when caption.json lists none; with contact parts the contact
+relations (holding, sitting on, ...) are left to L_contact and the rest get ``w_relation_contact``;
+``--relation-dof depth`` (default) lets it move the object only along its viewing rays), and writes ``optimize/``: posed ``human.ply``,
 ``object.ply``, ``body.npz``, ``object_pose.json``, ``losses.csv``, ``losses.png``,
 ``renders/`` (front before/after, 4 novel views), ``turntable.gif``, ``checkpoint.pt``.
 
@@ -89,10 +88,12 @@ class OptimizeParams:
     # relation prior move objects that init-object had placed metres off; once init-object's depth cues
     # put them within ~10 cm it only added drift, so the default is the paper's rate (docs/departures.md).
     lr_object_pose_noncontact: float | None = None
-    # The text relation prior: off by default.  On the 12-scene synthetic benchmark with the current
-    # init (object within ~5-15 cm) it moved non-contact objects away: mean CD_object 8.7 cm before,
-    # 8.4 after with the prior off, 23.3 with it on (w 1, paper lrs).  "auto" = on when relations exist.
-    relation: str = "off"  # off | auto | on
+    # The text relation prior, "auto" = on when the caption has relations (contact relations are left to
+    # L_contact when the caption names contact parts).  Its first formulation (every pose parameter,
+    # squared terms) moved well-placed objects away and was off by default; the bounded one (depth dof,
+    # dead zone, robust terms, depth prior) is near-neutral on a good init and pulls a wrong depth back
+    # (bench/relation_prior.py, docs/departures.md "Relation prior, bounded").
+    relation: str = "auto"  # off | auto | on
     # what L_relation may move: "depth" (default) = the object only along its viewing rays (the pose's
     # log_depth, which the image terms cannot see), the body not at all; "full" = every object pose and
     # body parameter (the first formulation: it dragged objects off their silhouettes, docs/departures.md)
@@ -560,7 +561,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="5",
+    version="6",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         lr_object_pose_noncontact: float = typer.Option(None, "--lr-object-pose-noncontact",
                                                         help="object pose lr for captions without contact parts "
                                                         "(default: --lr-object-pose)"),
-        relation: str = typer.Option("off", "--relation", help="off | auto | on: text relation prior from caption.json "
+        relation: str = typer.Option("auto", "--relation", help="off | auto | on: text relation prior from caption.json "
                                      "(auto: on when the caption has relations, parsed on the fly if needed)"),
         relation_dof: str = typer.Option("depth", "--relation-dof",
                                          help="what L_relation moves: depth (the object along its viewing rays only) | full"),

@@ -93,13 +93,20 @@ def _band(d: Tensor, lo: float, hi: float) -> Tensor:
     return F.relu(lo - d) ** 2 + F.relu(d - hi) ** 2
 
 
+ALL_SPREAD = 0.1  # "all": weight of the other parts' excess over the best one
+
+
 def _reduce(values: Tensor, mode: str) -> Tensor:
-    """"any": the best subject part counts (soft-min); "all": the mean over subject parts."""
+    """"any": the best subject part counts; "all": the best part plus ``ALL_SPREAD`` times the mean
+    excess of the others, ``min + ALL_SPREAD (mean - min)``: 0 only when every part satisfies the
+    relation, but when the parts disagree (one hand at the ball, the other 40 cm off) a mis-fitted
+    limb is likelier than a misplaced object, and the far part's pull is damped."""
     if values.numel() == 1:
         return values.reshape(())
+    best = values.min()
     if mode == "any":
-        return values.min()
-    return values.mean()
+        return best
+    return best + ALL_SPREAD * (values.mean() - best)
 
 
 ANGLE_TOL_DEG = 10.0  # direction terms are 0 within this angle
