@@ -94,17 +94,16 @@ def solve_pose(
     return {bone_labels[b]: R for b, R in deltas.items()}
 
 
-BODY_FRONT = np.array([0.0, 0.0, -1.0])  # the person's front in the body frame (docs/CONTRACTS.md, Body)
-
-
 def body_axis(body, out, what: str) -> tuple[np.ndarray, np.ndarray]:
     """(origin (3,), unit direction (3,)) of a body axis in ``out`` (a BodyOutput): ``"gaze"`` = the head
     joint and the head bone's front; ``"point right|left"`` = the shoulder -> index fingertip line.
     The same definitions as the relation prior (stages.core.guidance.relations.relation_geometry)."""
+    from stages.core.guidance.relations import BODY_FRONT
+
     J = out.joints.detach().double().numpy()
     if what == "gaze":
         R = out.bone_transforms[body.joint_index("head"), :3, :3].detach().double().numpy()
-        return J[body.joint_index("head")], R @ BODY_FRONT
+        return J[body.joint_index("head")], R @ np.asarray(BODY_FRONT)
     if what in ("point right", "point left"):
         side = what.split()[1]
         origin = J[body.joint_index(f"{side}_shoulder")]
