@@ -82,3 +82,42 @@ def test_comparison_strip_shows_the_difference():
     assert (np.abs(before - after).max(axis=2) > 0.1).sum() > 40  # the object moved (two ~7x7 px boxes)
     orange = (after[..., 0] > 0.6) & (after[..., 2] < 0.4)
     assert orange[:, 32:].sum() > orange[:, :32].sum()  # the final object is right of centre
+
+
+@pytest.fixture(scope="module")
+def relation_bench():
+    spec = importlib.util.spec_from_file_location("bench_relation_prior", ROOT / "bench" / "relation_prior.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_relation_bench_summary_and_table(relation_bench):
+    def row(scene, group, f, off, on):
+        m = lambda cd: {"metrics": {"cd_object_cm": cd}, "relations": ["looking at"], "left_to_contact": []}  # noqa: E731
+        return {"scene": scene, "group": group, "factor": f, "off": m(off), "auto": m(on)}
+
+    rows = [row("a", "non-contact", 1.0, 10.0, 8.0), row("b", "non-contact", 1.0, 6.0, 6.0),
+            row("a", "non-contact", 0.75, 90.0, 30.0), row("c", "contact", 1.0, 5.0, 5.0)]
+    summary = relation_bench.summarize(rows)
+    by = {(s["group"], s["factor"]): s for s in summary}
+    assert by[("non-contact", 1.0)]["off"] == 8.0 and by[("non-contact", 1.0)]["auto"] == 7.0
+    assert by[("non-contact", 1.0)]["ratio"] == pytest.approx(7.0 / 8.0)
+    assert by[("non-contact", 0.75)]["ratio"] == pytest.approx(1 / 3) and by[("contact", 1.0)]["n"] == 1
+    md = relation_bench.markdown(summary, rows, {"scenes": 3, "size": 64, "steps": 2, "date": "d", "total_s": 60.0,
+                                                 "machine": "m"})
+    assert "| non-contact | 0.75 | 1 | 90.00 | 30.00 | 0.33 |" in md and "looking at" in md
+
+
+def test_relation_bench_scales_the_object_depth_about_the_camera(relation_bench, tmp_path):
+    from stages.object.pose import load_object_pose, save_object_pose
+
+    ws = tmp_path / "ws"
+    (ws / "object").mkdir(parents=True)
+    R = np.eye(3)
+    save_object_pose(ws / "object" / "pose.json", R, np.array([0.1, -0.2, 2.0]), 0.3)
+    relation_bench.scale_object_depth(ws, 1.3)
+    R2, t2, s2 = load_object_pose(ws / "object" / "pose.json")
+    np.testing.assert_allclose(R2, R)
+    np.testing.assert_allclose(t2, [0.13, -0.26, 2.6])
+    assert s2 == pytest.approx(0.39)
