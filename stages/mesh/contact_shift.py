@@ -129,15 +129,16 @@ def spread_displacement(vertices: np.ndarray, faces: np.ndarray, handles: np.nda
     return (field_u * fall[:, None])[inv]
 
 
-def _handles(verts: np.ndarray, gauss: np.ndarray, contact: np.ndarray, radius: float) -> np.ndarray:
+def _handles(verts: np.ndarray, gauss_tree, contact: np.ndarray, radius: float) -> np.ndarray:
     """Vertex ids corresponding to contact Gaussians (see module doc, step 2); the vertices owned
-    through "nearest Gaussian" must also lie within ``radius`` of it."""
+    through "nearest Gaussian" must also lie within ``radius`` of it.  ``gauss_tree``: cKDTree of the
+    side's Gaussian centres."""
     from scipy.spatial import cKDTree
 
     if not contact.any():
         return np.zeros(0, np.int64)
-    nearest_vertex = cKDTree(verts).query(gauss[contact])[1]
-    d, nearest_gauss = cKDTree(gauss).query(verts)
+    nearest_vertex = cKDTree(verts).query(gauss_tree.data[contact])[1]
+    d, nearest_gauss = gauss_tree.query(verts)
     own = np.nonzero(contact[nearest_gauss] & (d < radius))[0]
     return np.unique(np.r_[nearest_vertex, own]).astype(np.int64)
 
@@ -158,25 +159,21 @@ def _cap(disp: np.ndarray, limit: float) -> np.ndarray:
     return disp * np.minimum(1.0, limit / np.maximum(norm, 1e-30))
 
 
-def gaussian_gap_fraction(vertices: np.ndarray, mesh_gap: np.ndarray, own_means: np.ndarray,
-                          other_means: np.ndarray) -> np.ndarray:
+def gaussian_gap_fraction(vertices: np.ndarray, mesh_gap: np.ndarray, own_tree, own_gaps: np.ndarray) -> np.ndarray:
     """(H,) share of each handle's mesh gap to close: ``clip(1 - g / d, 0, 1)`` with ``d`` = ``mesh_gap``
-    (H,) and ``g`` the distance from the handle's nearest own Gaussian (``own_means`` (N,3)) to the
-    nearest Gaussian of the other side (``other_means`` (M,3))."""
-    from scipy.spatial import cKDTree
-
-    nearest = cKDTree(own_means).query(vertices)[1]
-    g = cKDTree(other_means).query(own_means[nearest])[0]
+    (H,) and ``g`` the gap (``own_gaps`` (N,), from :func:`gaussian_gaps`) of the handle's nearest own
+    Gaussian (``own_tree``: cKDTree of the side's Gaussian centres)."""
+    g = own_gaps[own_tree.query(vertices)[1]]
     return np.clip(1.0 - g / np.maximum(mesh_gap, 1e-9), 0.0, 1.0)
 
 
-def contact_gaussians(human_means: np.ndarray, object_means: np.ndarray, thresh: float) -> tuple[np.ndarray, np.ndarray]:
-    """(Nh,) and (No,) bool: Gaussians of each side within ``thresh`` of the other side's Gaussians."""
+def gaussian_gaps(human_means: np.ndarray, object_means: np.ndarray):
+    """Each Gaussian's distance to the nearest Gaussian of the other side: (gaps_h (Nh,), gaps_o (No,),
+    tree_h, tree_o) with the cKDTrees of both sides' centres (reused for the handles)."""
     from scipy.spatial import cKDTree
 
-    dh = cKDTree(object_means).query(human_means, distance_upper_bound=thresh)[0]
-    do = cKDTree(human_means).query(object_means, distance_upper_bound=thresh)[0]
-    return dh < thresh, do < thresh
+    tree_h, tree_o = cKDTree(human_means), cKDTree(object_means)
+    return tree_o.query(human_means)[0], tree_h.query(object_means)[0], tree_h, tree_o
 
 
 def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v: np.ndarray, object_f: np.ndarray,
@@ -191,9 +188,10 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
     object_means = np.asarray(object_means, np.float64)
     human_v = np.asarray(human_v, np.float64)
     object_v = np.asarray(object_v, np.float64)
-    ch, co = contact_gaussians(human_means, object_means, p.thresh)
-    hh = _handles(human_v, human_means, ch, p.thresh)
-    oh = _handles(object_v, object_means, co, p.thresh)
+    gaps_h, gaps_o, tree_h, tree_o = gaussian_gaps(human_means, object_means)
+    ch, co = gaps_h < p.thresh, gaps_o < p.thresh  # contact Gaussians (step 1)
+    hh = _handles(human_v, tree_h, ch, p.thresh)
+    oh = _handles(object_v, tree_o, co, p.thresh)
     info: dict = {"contact_gaussians_human": int(ch.sum()), "contact_gaussians_object": int(co.sum())}
 
     new_o = object_v.copy()
@@ -202,7 +200,7 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         ok = dist <= p.max_shift
         info["object_handles_skipped"] = int((~ok).sum())
         oh = oh[ok]
-        share = (gaussian_gap_fraction(object_v[oh], dist[ok], object_means, human_means)
+        share = (gaussian_gap_fraction(object_v[oh], dist[ok], tree_o, gaps_o)
                  if p.target == "gaussians" else np.ones(len(oh)))
         disp = _cap(share[:, None] * (target[ok] - object_v[oh]), p.thresh)
         new_o = object_v + spread_displacement(object_v, object_f, oh, disp, p.object_radius)
@@ -213,7 +211,7 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
         ok = dist <= p.max_shift
         info["human_handles_skipped"] = int((~ok).sum())
         hh = hh[ok]
-        share = (gaussian_gap_fraction(human_v[hh], dist[ok], human_means, object_means)
+        share = (gaussian_gap_fraction(human_v[hh], dist[ok], tree_h, gaps_h)
                  if p.target == "gaussians" else np.ones(len(hh)))
         disp = _cap(p.human_shift * share[:, None] * (target[ok] - human_v[hh]), p.thresh)
         new_h = human_v + spread_displacement(human_v, human_f, hh, disp, p.human_radius)
