@@ -71,6 +71,12 @@ class ObjectPose:
             return (self.R().double().numpy(), self.world_t().double().numpy(), float(self.s()))
 
 
+def depth_gate(log_depth: torch.Tensor) -> torch.Tensor:
+    """``e^(log_depth - sg(log_depth))``: value 1, derivative 1 w.r.t. ``log_depth``.  Multiplying
+    log_depth-detached world points by it hands their depth-scale gradient to log_depth alone."""
+    return (log_depth - log_depth.detach()).exp()
+
+
 def pose_points(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """Canonical points (P, 3) -> world (P, 3)."""
     return s * points @ R.T + t

@@ -12,7 +12,7 @@ Parameter groups (Adam, each with its own learning rate):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -20,7 +20,7 @@ from stages.core.body.human_gaussians import HumanGaussians
 from stages.core.body.model import BodyModel
 from stages.core.body.params import BodyOutput, BodyParams
 from stages.core.gaussians import Gaussians, similarity_transform
-from stages.optimize.pose import ObjectPose, pose_points
+from stages.optimize.pose import ObjectPose, depth_gate, pose_points
 
 GROUPS = ("object_pose", "human_pose", "gaussians")
 HUMAN_ATTRS = ("offsets", "quats", "log_scales", "opacity_logits", "rgb")
@@ -137,8 +137,9 @@ class Scene:
         R, t, s = self.pose.R(), self.pose.world_t(), self.pose.s()
         k = self.pose.log_depth.detach().exp()
         image_object = similarity_transform(self.object, R, self.pose.t * k, self.pose.log_s.exp() * k)
-        return SceneForward(out, human, similarity_transform(self.object, R, t, s), R, t, s, self.pose.log_depth,
-                            image_object)
+        gate = depth_gate(self.pose.log_depth)  # the same Gaussians, scaled about the camera by 1 with log_depth live
+        obj = replace(image_object, means=image_object.means * gate, log_scales=image_object.log_scales + torch.log(gate))
+        return SceneForward(out, human, obj, R, t, s, self.pose.log_depth, image_object)
 
     def object_points(self, fwd: SceneForward) -> torch.Tensor:
         """World object points (Q, 3) for collision: posed mesh vertices, else Gaussian centres."""

@@ -317,6 +317,7 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
     import dataclasses
 
     from stages.core.guidance import relations as rel
+    from stages.optimize.pose import depth_gate
 
     lo, hi = bounds
 
@@ -324,8 +325,7 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
         points = loop.scene.object_points(fwd)
         body_out, R, t, s = fwd.body, fwd.R, fwd.t, fwd.s
         if dof == "depth":
-            ld = fwd.log_depth
-            k = (ld - ld.detach()).exp()
+            k = depth_gate(fwd.log_depth)
             R, t, s, points = R.detach(), t.detach() * k, s.detach() * k, points.detach() * k
             body_out = dataclasses.replace(body_out, **{f.name: getattr(body_out, f.name).detach()
                                                         for f in dataclasses.fields(body_out)
