@@ -24,12 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-for var, sub in {"ANNY_CACHE_DIR": "anny", "WARP_CACHE_PATH": "warp", "HF_HOME": "hf", "MPLCONFIGDIR": "mpl",
-                 "TEHOR_CACHE_DIR": "tehor"}.items():
-    os.environ.setdefault(var, str(ROOT / ".cache" / sub))
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hoi import ROOT, scene_list  # noqa: E402  (also sets the cache / offline environment, as for bench/hoi.py)
 
 RERUN = ("optimize", "to-mesh", "evaluate")
 
@@ -74,9 +70,6 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=ROOT / ".cache" / "bench_hoi", help="bench/hoi.py's workspaces")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs")
     args = ap.parse_args()
-
-    sys.path.insert(0, str(ROOT / "bench"))
-    from hoi import scene_list
 
     from stages.synth.recipes import CONTACT
     from stages.synth.scene import generate_scene, write_scene

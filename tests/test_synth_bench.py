@@ -12,12 +12,16 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def hoi():
-    spec = importlib.util.spec_from_file_location("bench_hoi", ROOT / "bench" / "hoi.py")
+def _bench_module(name: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.fixture(scope="module")
+def hoi():
+    return _bench_module("hoi")
 
 
 def test_scene_list_covers_every_scenario(hoi):
@@ -86,10 +90,7 @@ def test_comparison_strip_shows_the_difference():
 
 @pytest.fixture(scope="module")
 def relation_bench():
-    spec = importlib.util.spec_from_file_location("bench_relation_prior", ROOT / "bench" / "relation_prior.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _bench_module("relation_prior")
 
 
 def test_relation_bench_summary_and_table(relation_bench):
