@@ -246,3 +246,27 @@ def test_contact_relations_are_left_to_the_contact_term():
     kept, by_contact = split_contact_relations(rels, has_contact=True)
     assert [r["relation"] for r in kept] == ["looking at"] and [r["relation"] for r in by_contact] == ["holding"]
     assert split_contact_relations(rels, has_contact=False) == (rels, [])
+
+
+def test_seat_relations_get_the_object_points(ws):
+    """Only sitting on / riding read the object's points; the term passes them (depth-gated) to the seat test."""
+    from stages.core.guidance import relations as rel
+    from stages.optimize.loop import OptimConfig, Optimization
+    from stages.optimize.losses import LossWeights
+    from stages.optimize.stage import OptimizeParams, load_inputs, relation_term
+
+    ctx = StageContext(ws=ws, out=ws / "unused", stage="optimize")
+    loaded = load_inputs(ctx, OptimizeParams(), SIZE)
+    weights = LossWeights(rgb=0, mask=0, appr=0, contact=0, collision=0, relation=1.0)
+    sit = [{"relation": "sitting on", "subject": ["hips"], "mode": "all"}]
+    loop = Optimization(loaded.scene, loaded.targets, OptimConfig(weights=weights),
+                        extra_terms={"relation": relation_term(sit, loaded.canon_bounds, "depth")})
+    fwd = loop.scene.forward()
+    value, _ = loop.extra_terms["relation"](loop, fwd, 0)
+    pelvis = fwd.body.joints[loop.scene.body.joint_index("pelvis")].detach()
+    points = loop.scene.object_points(fwd).detach()
+    box = rel.object_box(*loaded.canon_bounds, fwd.R.detach(), fwd.t.detach(), fwd.s.detach())
+    expected = rel.sitting_on_loss(pelvis, box, torch.tensor([0.0, -1.0, 0.0]), points)
+    assert float(value) == pytest.approx(float(expected), rel=1e-5, abs=1e-9) and float(value) > 0
+    value.backward()
+    assert loop.scene.pose.log_depth.grad.abs() > 0

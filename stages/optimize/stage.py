@@ -320,13 +320,15 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
     from stages.optimize.pose import depth_gate
 
     lo, hi = bounds
+    needs_points = any(r.get("relation") in rel.SEAT_RELATIONS for r in relations)
 
     def term(loop: Optimization, fwd, step: int):
-        points = loop.scene.object_points(fwd)
+        points = loop.scene.object_points(fwd) if needs_points else None
         body_out, R, t, s = fwd.body, fwd.R, fwd.t, fwd.s
         if dof == "depth":
             k = depth_gate(fwd.log_depth)
-            R, t, s, points = R.detach(), t.detach() * k, s.detach() * k, points.detach() * k
+            R, t, s = R.detach(), t.detach() * k, s.detach() * k
+            points = None if points is None else points.detach() * k
             body_out = dataclasses.replace(body_out, **{f.name: getattr(body_out, f.name).detach()
                                                         for f in dataclasses.fields(body_out)
                                                         if isinstance(getattr(body_out, f.name), torch.Tensor)})

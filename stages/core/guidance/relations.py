@@ -193,6 +193,7 @@ def _over_top(points: Tensor, box: ObjectBox, up: Tensor, lo: float, hi: float) 
 
 
 SEAT_RADIUS = 0.15  # object points this close (horizontally) to the pelvis make up the seat under it
+SEAT_RELATIONS = ("sitting on", "riding")  # the relations that read RelationGeometry.object_points
 
 
 def seat_height(pelvis: Tensor, points: Tensor, up: Tensor, radius: float = SEAT_RADIUS) -> Tensor | None:
