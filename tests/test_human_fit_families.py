@@ -91,3 +91,48 @@ def test_occluded_arm_mirrors_its_partner(anny_body):
     gap = (r.params.pose[ix("right_shoulder")] - sagittal * r.params.pose[ix("left_shoulder")]).norm()
     gap0 = (r0.params.pose[ix("right_shoulder")] - sagittal * r0.params.pose[ix("left_shoulder")]).norm()
     assert float(gap) < 0.5 * float(gap0)
+
+
+def _upper_arm_z(body, params) -> dict[str, float]:
+    """Body-frame z of each upper arm's unit direction (the person faces -z: < 0 is in front)."""
+    from stages.core.rotations import axis_angle_to_matrix
+
+    with torch.no_grad():
+        out = body.forward(params, vertices=False)
+    R = axis_angle_to_matrix(params.global_orient)
+    z = {}
+    for side in ("left", "right"):
+        d = R.T @ (out.joints[body.joint_index(f"{side}_elbow")] - out.joints[body.joint_index(f"{side}_shoulder")])
+        z[side] = float(d[2] / d.norm())
+    return z
+
+
+def test_upper_arms_do_not_swing_behind_the_shoulders(anny_body, monkeypatch):
+    """Holding a box with both hands: the 2D keypoints fit an elbow in front of the shoulder and one
+    behind it alike.  With the upper-arm BACKWARD_LIMIT the fit keeps both in front (as the GT has
+    them); with the old 0.4 limit the left one swung back and the elbows landed farther from the GT."""
+    import stages.human.fitting as fitting
+    from stages.synth.scene import generate_scene
+
+    s = generate_scene("hold-both-hands", seed=0, size=160)
+    cfg = fitting.FitConfig(steps=60, silhouette_steps=30, global_steps=20, probe_steps=30, yaw_starts=(0.0,),
+                            families=("standing", "forearms_forward"), hinted=("forearms_forward",),
+                            silhouette_anchors=2000, silhouette_size=96)
+
+    def elbow_error_cm(params) -> float:
+        with torch.no_grad():
+            a, b = anny_body.forward(s.body_params, vertices=False), anny_body.forward(params, vertices=False)
+        ix = anny_body.joint_index
+        err = [((a.joints[ix(j)] - a.joints[ix("pelvis")]) - (b.joints[ix(j)] - b.joints[ix("pelvis")])).norm()
+               for j in ("left_elbow", "right_elbow")]
+        return 100.0 * float(sum(err) / 2)
+
+    fit = fitting.fit_body(anny_body, s.camera, s.keypoints, s.human_mask, cfg)
+    for a, b in (("left_shoulder", "left_elbow"), ("right_shoulder", "right_elbow")):
+        monkeypatch.setitem(fitting.BACKWARD_LIMIT, (a, b), 0.4)
+    loose = fitting.fit_body(anny_body, s.camera, s.keypoints, s.human_mask, cfg)
+    z, z_loose = _upper_arm_z(anny_body, fit.params), _upper_arm_z(anny_body, loose.params)
+    err, err_loose = elbow_error_cm(fit.params), elbow_error_cm(loose.params)
+    print(f"upper-arm z {z} (limit 0.4: {z_loose}); elbow error {err:.1f} cm (limit 0.4: {err_loose:.1f} cm)")
+    assert max(z.values()) < 0.1
+    assert err < err_loose

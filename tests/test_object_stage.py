@@ -119,6 +119,34 @@ def test_human_contact_ties_the_depth(tmp_path):
     assert abs(pose["t"][2] - hand_z) < 0.05 * hand_z
 
 
+def test_near_relation_depth_cue_and_its_switch(tmp_path):
+    """"reaching toward" (no contact): the size-prior depth is pulled toward the hand; --relation off ignores it."""
+    import torch
+
+    from stages.core.body import load_body_model
+
+    body = load_body_model("anny")
+    params = body.default_params()
+    params.transl = torch.tensor([0.0, 0.0, 3.0])
+    caption = {"object": "box", "holistic": "A person is reaching toward a box.", "contact": [],
+               "relations": [{"relation": "reaching toward", "subject": ["right hand"], "confidence": 1.0}]}
+    ws, sc = _workspace(tmp_path, caption=caption)
+    (ws / "human").mkdir()
+    params.save(ws / "human/body.npz")
+    write_mask(tmp_path / "mask.png", sc.mask)
+    base = ["init-object", ws, "--mask", tmp_path / "mask.png", "--mesh", tmp_path / "object.obj", "--gaussians", 500,
+            "--refine-steps", 0]
+    r = _cli(*base)
+    assert r.exit_code == 0, r.output
+    near = json.loads((ws / "object/pose.json").read_text())
+    r = _cli(*base, "--relation", "off")
+    assert r.exit_code == 0, r.output
+    off = json.loads((ws / "object/pose.json").read_text())
+    assert near["depth_source"] == "size prior + near right hand"
+    assert off["depth_source"] == "size prior"
+    assert abs(near["t"][2] - off["t"][2]) > 0.01
+
+
 @pytest.mark.parametrize(
     "args, code, text",
     [
@@ -133,6 +161,7 @@ def test_human_contact_ties_the_depth(tmp_path):
         (["--dino-model", "nodir", "--sam-model", "nodir"], 3, "not a folder"),
         (["--bbox", "10,10,100,100", "--depth-model", "nodir"], 3, "not a folder"),
         (["--bbox", "10,10,100,100", "--backend", "depth"], 2, "--depth-model"),
+        (["--bbox", "10,10,100,100", "--relation", "on"], 2, "--relation on"),
     ],
 )
 def test_usage_errors_are_one_line(tmp_path, args, code, text):

@@ -94,20 +94,25 @@ def relation_bench():
 
 
 def test_relation_bench_summary_and_table(relation_bench):
-    def row(scene, group, f, off, on):
-        m = lambda cd: {"metrics": {"cd_object_cm": cd}, "relations": ["looking at"], "left_to_contact": []}  # noqa: E731
-        return {"scene": scene, "group": group, "factor": f, "off": m(off), "auto": m(on)}
+    def row(scene, group, f, off, init, on):
+        m = lambda cd: cd and {"metrics": {"cd_object_cm": cd}, "relations": ["looking at"], "left_to_contact": []}  # noqa: E731
+        return {"scene": scene, "group": group, "factor": f, "off": m(off), "init": m(init), "auto": m(on)}
 
-    rows = [row("a", "non-contact", 1.0, 10.0, 8.0), row("b", "non-contact", 1.0, 6.0, 6.0),
-            row("a", "non-contact", 0.75, 90.0, 30.0), row("c", "contact", 1.0, 5.0, 5.0)]
+    rows = [row("a", "non-contact", 1.0, 10.0, 9.0, 8.0), row("b", "non-contact", 1.0, 6.0, 7.0, 6.0),
+            row("a", "non-contact", 0.75, 90.0, 60.0, 30.0), row("c", "contact", 1.0, 5.0, None, 5.0)]
     summary = relation_bench.summarize(rows)
     by = {(s["group"], s["factor"]): s for s in summary}
     assert by[("non-contact", 1.0)]["off"] == 8.0 and by[("non-contact", 1.0)]["auto"] == 7.0
     assert by[("non-contact", 1.0)]["ratio"] == pytest.approx(7.0 / 8.0)
-    assert by[("non-contact", 0.75)]["ratio"] == pytest.approx(1 / 3) and by[("contact", 1.0)]["n"] == 1
+    assert by[("non-contact", 1.0)]["ratio_loss"] == pytest.approx(7.0 / 8.0)
+    assert by[("non-contact", 0.75)]["ratio"] == pytest.approx(1 / 3)
+    assert by[("non-contact", 0.75)]["ratio_loss"] == pytest.approx(0.5)
+    assert by[("contact", 1.0)]["n"] == 1 and by[("contact", 1.0)]["init"] is None
+    assert by[("contact", 1.0)]["ratio_loss"] is None
     md = relation_bench.markdown(summary, rows, {"scenes": 3, "size": 64, "steps": 2, "date": "d", "total_s": 60.0,
                                                  "machine": "m"})
-    assert "| non-contact | 0.75 | 1 | 90.00 | 30.00 | 0.33 |" in md and "looking at" in md
+    assert "| non-contact | 0.75 | 1 | 90.00 | 60.00 | 30.00 | 0.33 | 0.50 |" in md and "looking at" in md
+    assert "| contact | 1 | 1 | 5.00 | — | 5.00 | 1.00 | — |" in md
 
 
 def test_relation_bench_scales_the_object_depth_about_the_camera(relation_bench, tmp_path):

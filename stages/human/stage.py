@@ -267,7 +267,7 @@ def _project_fitted(body, params, camera) -> np.ndarray:
 
 STAGE = Stage(
     name="init-human",
-    version="2",
+    version="3",  # 3: upper arms may not swing behind the shoulder (BACKWARD_LIMIT)
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json",),  # its text hints at the pose family (sitting, a raised leg, ...)
     outputs=OUTPUTS,

@@ -51,6 +51,9 @@ class ObjectParams:
     placement: str = "area"  # area | vertices
     fit_views: int = 0  # > 0: fit Gaussian colours/opacities/scales to mesh renders from this many views (paper: 360)
     fit_size: int = 64  # render size of those views
+    # the text relation prior's depth cue: "auto" = a near relation in the caption ("reaching toward",
+    # "catching") pulls the size-prior depth toward its body part (depth_cues.py); "off" ignores relations
+    relation: str = "auto"  # auto | off
     seed: int = 0
 
 
@@ -82,6 +85,8 @@ def _validate(p: ObjectParams) -> None:
         raise UsageError(f"init-object --gaussians {p.n_gaussians}: use at least 100")
     if p.fit_views < 0 or p.fit_size < 16:
         raise UsageError("init-object: --fit-views must be >= 0 and --fit-size >= 16")
+    if p.relation not in ("auto", "off"):
+        raise UsageError(f"init-object --relation {p.relation}: choose auto or off")
     if p.placement not in ("area", "vertices"):
         raise UsageError(f"init-object --placement {p.placement}: choose area or vertices")
     for flag, d in (("--dino-model", p.dino_model), ("--sam-model", p.sam_model), ("--depth-model", p.depth_model)):
@@ -233,7 +238,7 @@ def run(ctx: StageContext, p: ObjectParams) -> StageResult:
     info.update({"search_iou": round(est.iou, 4), "candidates": p.rotations})
 
     # ---- metric depth: depth model aligned to the human, else the human's contact parts
-    human_depth = _load_human(ctx, contact, _near_parts(ctx), info)
+    human_depth = _load_human(ctx, contact, _near_parts(ctx) if p.relation == "auto" else [], info)
     depth_source = "size prior"
     if backend == "depth":
         t, s, depth_info = _depth_model_alignment(ctx, p, image, K, mask, sv, sf, R, t, s, human_depth)

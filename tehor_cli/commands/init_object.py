@@ -33,6 +33,8 @@ def register(app: typer.Typer) -> None:
         placement: str = typer.Option("area", "--placement", help="area (surface samples) | vertices (paper)"),
         fit_views: int = typer.Option(0, "--fit-views", help="fit the Gaussians to renders of the mesh from N views (paper: 360; slow on CPU)"),
         fit_size: int = typer.Option(64, "--fit-size", help="render size of the --fit-views views"),
+        relation: str = typer.Option("auto", "--relation", help="auto|off: a near relation in the caption (reaching "
+                                     "toward, catching) pulls the object's depth toward its body part"),
         seed: int = typer.Option(0, "--seed"),
         force: bool = Force,
         dry_run: bool = DryRun,
@@ -46,6 +48,7 @@ def register(app: typer.Typer) -> None:
             backend=backend, mask=as_path(mask), bbox=bbox, dino_model=as_path(dino_model), sam_model=as_path(sam_model),
             prompt=prompt, mesh=as_path(mesh), primitive=primitive, command=command, command_timeout_s=command_timeout,
             size_m=size_m, depth_model=as_path(depth_model), rotations=rotations, refine_steps=refine_steps,
-            n_gaussians=gaussians, placement=placement, fit_views=fit_views, fit_size=fit_size, seed=seed,
+            n_gaussians=gaussians, placement=placement, fit_views=fit_views, fit_size=fit_size, relation=relation,
+            seed=seed,
         )
         run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))
