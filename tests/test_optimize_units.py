@@ -218,3 +218,26 @@ def test_frozen_groups_cache_matches_uncached_forward_and_object_gradients(tiny_
     assert not frozen.scene.params.pose.requires_grad and frozen.scene.human.rgb.grad is None
     for a, b in zip(grads[0], grads[1], strict=True):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+
+
+def test_object_depth_has_its_own_rate(tiny_ws):
+    """log_depth is the object_depth group's alone, at lr_object_depth (logged per step); the paper preset
+    moves it at the object pose rate; a 0 rate freezes it while the rest of the pose moves."""
+    from stages.optimize.stage import LR_OBJECT_DEPTH, OptimizeParams, effective_lrs
+
+    ws, _ = tiny_ws
+    loop = _loop(ws, lr_object_depth=3e-3, extra_terms={"pull": lambda lp, fwd, step: (fwd.log_depth - 0.5) ** 2})
+    groups = {g["name"]: g["params"] for g in loop.opt.param_groups}
+    assert [p is loop.scene.pose.log_depth for p in groups["object_depth"]] == [True]
+    assert all(p is not loop.scene.pose.log_depth for p in groups["object_pose"])
+    row = loop.step()
+    assert row["lr_object_depth"] == pytest.approx(3e-3) and row["lr_object_pose"] == pytest.approx(loop.config.lr_object_pose)
+    assert 0 < float(loop.scene.pose.log_depth) <= 3e-3 * 1.01  # Adam's first step: about lr, toward the pull
+    frozen = _loop(ws, lr_object_depth=0.0, extra_terms={"pull": lambda lp, fwd, step: (fwd.log_depth - 0.5) ** 2})
+    t0 = frozen.scene.pose.t.detach().clone()
+    frozen.step()
+    frozen.step()
+    assert float(frozen.scene.pose.log_depth) == 0.0 and not torch.equal(frozen.scene.pose.t.detach(), t0)
+    p = OptimizeParams()
+    assert effective_lrs(p)["lr_object_depth"] == LR_OBJECT_DEPTH < p.lr_object_pose
+    assert effective_lrs(OptimizeParams(paper_lrs=True))["lr_object_depth"] == 1e-2

@@ -30,7 +30,7 @@ from stages.optimize.losses import TERMS, LossWeights, contact_loss, recon_mask,
 from stages.optimize.scene import GROUPS, Scene, SceneForward
 from stages.optimize.views import sample_view
 
-CHECKPOINT_VERSION = 2  # 2: object pose has log_depth
+CHECKPOINT_VERSION = 3  # 2: object pose has log_depth; 3: log_depth in its own group (object_depth)
 # Extra loss terms (tests, the relation prior): fn(loop, fwd, step) -> scalar tensor, or
 # (scalar tensor, {column: float}) whose floats are logged in the step's row (losses.csv), by name.
 ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]
@@ -40,6 +40,7 @@ ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]
 class OptimConfig:
     steps: int = 200
     lr_object_pose: float = 1e-2
+    lr_object_depth: float = 1e-2  # ObjectPose.log_depth (stage default: see OptimizeParams)
     lr_human_pose: float = 1e-4
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1
@@ -69,7 +70,8 @@ class OptimConfig:
         return float(self.tau_start * (self.tau / self.tau_start) ** f)
 
     def base_lrs(self) -> dict[str, float]:
-        return {"object_pose": self.lr_object_pose, "human_pose": self.lr_human_pose, "gaussians": self.lr_gaussians}
+        return {"object_pose": self.lr_object_pose, "object_depth": self.lr_object_depth,
+                "human_pose": self.lr_human_pose, "gaussians": self.lr_gaussians}
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -2,8 +2,9 @@
 
 Parameter groups (Adam, each with its own learning rate):
 
-* ``object_pose``: 6D rotation, translation, log-scale and log depth-scale of the object
-  (stages/optimize/pose.py).
+* ``object_pose``: 6D rotation, translation and log-scale of the object (stages/optimize/pose.py).
+* ``object_depth``: the object's log depth-scale (``ObjectPose.log_depth``), the one channel the image
+  cannot see: only the 3D terms (contact, collision, relation prior) move it, at its own rate.
 * ``human_pose``: body pose θ (per-bone axis-angle), global orientation, translation, shape β
   (Anny phenotypes, clamped to the model's bounds after each step).
 * ``gaussians``: human (canonical offsets, rotations, log-scales, opacity logits, colours) and
@@ -22,7 +23,7 @@ from stages.core.body.params import BodyOutput, BodyParams
 from stages.core.gaussians import Gaussians, similarity_transform
 from stages.optimize.pose import ObjectPose, depth_gate, pose_points
 
-GROUPS = ("object_pose", "human_pose", "gaussians")
+GROUPS = ("object_pose", "object_depth", "human_pose", "gaussians")
 HUMAN_ATTRS = ("offsets", "quats", "log_scales", "opacity_logits", "rgb")
 OBJECT_ATTRS = ("means", "quats", "log_scales", "opacity_logits", "rgb")
 
@@ -85,7 +86,8 @@ class Scene:
     def groups(self) -> dict[str, list[torch.Tensor]]:
         p = self.params
         return {
-            "object_pose": [self.pose.rot6d, self.pose.t, self.pose.log_s, self.pose.log_depth],
+            "object_pose": [self.pose.rot6d, self.pose.t, self.pose.log_s],
+            "object_depth": [self.pose.log_depth],
             "human_pose": [p.pose, p.global_orient, p.transl, p.shape],
             "gaussians": [getattr(self.human, k) for k in HUMAN_ATTRS] + [getattr(self.object, k) for k in OBJECT_ATTRS],
         }

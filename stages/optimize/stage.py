@@ -16,7 +16,8 @@ default id is in the local HF cache), else clip when a CLIP model is given, else
 so once.
 
 Learning rates: the paper's (1e-2 object pose, 1e-4 human pose/shape, 1e-4 Gaussians) are
-available as ``--paper-lrs``.  The defaults raise the human pose/shape rate to 1e-3 and keep
+available as ``--paper-lrs``.  The object's depth-scale along its viewing rays (``log_depth``, not in
+the paper) has its own rate, ``--lr-object-depth`` (default ``LR_OBJECT_DEPTH``; 1e-2 under ``--paper-lrs``).  The defaults raise the human pose/shape rate to 1e-3 and keep
 the others: with 1e-4, 200 Adam steps move a joint by at most ~1° and the root by ~2 cm, too
 little to correct the embedded (keypoint-fitted) body.  The synthetic check
 (tests/test_optimize_synthetic.py, 64², 60 steps, object perturbed 15 cm / 20°) passes with both:
@@ -56,8 +57,10 @@ OUTPUTS = ("optimize/human.ply", "optimize/object.ply", "optimize/body.npz", "op
            "optimize/renders/front_after.png", "optimize/turntable.gif", "optimize/checkpoint.pt")
 MESH_CANDIDATES = ("object/mesh.obj", "object/mesh.glb")
 RESUME_FILE = ".tehor-resume/optimize.pt"
-PAPER_LRS = {"lr_object_pose": 1e-2, "lr_human_pose": 1e-4, "lr_gaussians": 1e-4}
+# the paper optimizes the object's whole pose at 1e-2; log_depth (our depth channel) moves at that rate too
+PAPER_LRS = {"lr_object_pose": 1e-2, "lr_object_depth": 1e-2, "lr_human_pose": 1e-4, "lr_gaussians": 1e-4}
 NOVEL_AZIMUTHS = (90.0, 180.0, 270.0)
+LR_OBJECT_DEPTH = 2.5e-3  # default Adam lr of the object's log depth-scale (group object_depth)
 # params that may differ between an interrupted run and its --resume
 RESUME_FREE = ("steps", "resume", "checkpoint_every")
 
@@ -69,6 +72,10 @@ class OptimizeParams:
     clip_model: str | None = None
     steps: int = 200
     lr_object_pose: float = 1e-2
+    # ObjectPose.log_depth (scale about the camera, invisible to the image): only contact, collision and
+    # the relation prior move it, and Adam turns their weak gradients (~1e-3) into full-rate steps; at
+    # 1e-2 contact slid hold-both-hands' box 13 cm after one hand (docs/departures.md "Object depth rate")
+    lr_object_depth: float = LR_OBJECT_DEPTH
     lr_human_pose: float = 1e-3
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1  # final / initial learning rate (exponential decay)
@@ -156,7 +163,7 @@ def _validate(p: OptimizeParams) -> None:
         raise UsageError(f"optimize --guidance {p.backend}: choose auto, none, sds or clip")
     if p.steps < 1:
         raise UsageError(f"optimize --steps {p.steps}: must be >= 1")
-    for name in ("lr_object_pose", "lr_human_pose", "lr_gaussians"):
+    for name in ("lr_object_pose", "lr_object_depth", "lr_human_pose", "lr_gaussians"):
         if not getattr(p, name) >= 0:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: must be >= 0")
     if not 0 < p.lr_decay <= 1:
@@ -188,7 +195,7 @@ def _validate(p: OptimizeParams) -> None:
 
 
 def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
-    """The three group lrs: the paper's with ``--paper-lrs``, else the params (the object pose rate is
+    """The four group lrs: the paper's with ``--paper-lrs``, else the params (the object pose rate is
     ``lr_object_pose_noncontact`` for captions without contact parts, when set)."""
     if p.paper_lrs:
         return dict(PAPER_LRS)
@@ -563,7 +570,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="6",
+    version="7",  # 7: log_depth in its own group at --lr-object-depth
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
