@@ -109,8 +109,8 @@ def _upper_arm_z(body, params) -> dict[str, float]:
 
 def test_upper_arms_do_not_swing_behind_the_shoulders(anny_body, monkeypatch):
     """Holding a box with both hands: the 2D keypoints fit an elbow in front of the shoulder and one
-    behind it alike.  With the upper-arm BACKWARD_LIMIT the fit keeps both in front (as the GT has
-    them); with the old 0.4 limit the left one swung back and the elbows landed farther from the GT."""
+    behind it alike.  With the upper-arm BACKWARD_LIMIT (0.1) the fit keeps both (nearly) in front, as
+    the GT has them; with the old 0.4 limit the left one swung back and the elbows landed farther off."""
     import stages.human.fitting as fitting
     from stages.synth.scene import generate_scene
 
@@ -134,5 +134,5 @@ def test_upper_arms_do_not_swing_behind_the_shoulders(anny_body, monkeypatch):
     z, z_loose = _upper_arm_z(anny_body, fit.params), _upper_arm_z(anny_body, loose.params)
     err, err_loose = elbow_error_cm(fit.params), elbow_error_cm(loose.params)
     print(f"upper-arm z {z} (limit 0.4: {z_loose}); elbow error {err:.1f} cm (limit 0.4: {err_loose:.1f} cm)")
-    assert max(z.values()) < 0.1
+    assert max(z.values()) < 0.15 and max(z_loose.values()) > 0.15
     assert err < err_loose

@@ -54,11 +54,12 @@ FAMILY_WORDS = {"sitting": ("sit", "seated"),  # not object words: "standing nex
                 "arms_forward": ("reach", "catch", "point", "push"), "forearms_forward": ("hold", "carry", "hand")}
 # joint-limit hinge: a thigh / upper arm may not swing further back than this (body-frame z of its unit
 # direction; the person faces -z).  Without it, "thigh back" and "thigh forward" explain the same 2D knee.
-# Upper arms: the elbow stays in front of the shoulder's frontal plane (z <= 0).  At 0.4 (24 deg back) the
-# fit swung 8 of 12 benchmark upper arms back by 0.2-0.5 (GT: -0.97..+0.07), which puts a held object
-# behind where the hands are: mean elbow error 10.3 / 9.4 cm -> 7.1 / 5.2 cm (right / left, root-aligned).
+# Upper arms: at most ~6 deg back (z <= 0.1).  At 0.4 (24 deg) the fit swung 8 of 12 benchmark upper arms
+# back by 0.2-0.5 (GT: -0.97..+0.07), which puts a held object behind where the hands are.  Root-aligned
+# wrist + elbow error (4 joints, cm) on the benchmark / on 10 held-out scenes: 39.2 / 28.5 at 0.4,
+# 29.2 / 27.4 at 0.1, 28.8 / 28.3 at 0.0 (docs/departures.md "Body fit").
 BACKWARD_LIMIT = {("left_hip", "left_knee"): 0.35, ("right_hip", "right_knee"): 0.35,
-                  ("left_shoulder", "left_elbow"): 0.0, ("right_shoulder", "right_elbow"): 0.0,
+                  ("left_shoulder", "left_elbow"): 0.1, ("right_shoulder", "right_elbow"): 0.1,
                   ("left_elbow", "left_wrist"): 0.3, ("right_elbow", "right_wrist"): 0.3}
 # A limb joint whose distal keypoints are all missing (occluded, dropped) copies its partner's rotation,
 # mirrored through the body's sagittal plane: (joint, partner, COCO keypoints that would constrain it).

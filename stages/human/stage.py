@@ -267,7 +267,7 @@ def _project_fitted(body, params, camera) -> np.ndarray:
 
 STAGE = Stage(
     name="init-human",
-    version="3",  # 3: upper arms may not swing behind the shoulder (BACKWARD_LIMIT)
+    version="4",  # 4: upper arms swing at most ~6 deg back (BACKWARD_LIMIT 0.1; 3 had 0.0)
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json",),  # its text hints at the pose family (sitting, a raised leg, ...)
     outputs=OUTPUTS,

@@ -17,9 +17,10 @@ so once.
 
 Learning rates: the paper's (1e-2 object pose, 1e-4 human pose/shape, 1e-4 Gaussians) are
 available as ``--paper-lrs``.  The object's depth-scale along its viewing rays (``log_depth``, not in
-the paper) has its own rate, ``--lr-object-depth`` (default ``LR_OBJECT_DEPTH``; 1e-2 under ``--paper-lrs``).  The defaults raise the human pose/shape rate to 1e-3 and keep
-the others: with 1e-4, 200 Adam steps move a joint by at most ~1° and the root by ~2 cm, too
-little to correct the embedded (keypoint-fitted) body.  The synthetic check
+the paper) has its own rate, ``--lr-object-depth`` (default ``LR_OBJECT_DEPTH``; 1e-2 under
+``--paper-lrs``).  The defaults raise the human pose/shape rate to 1e-3 and keep the others: with
+1e-4, 200 Adam steps move a joint by at most ~1° and the root by ~2 cm, too little to correct the
+embedded (keypoint-fitted) body.  The synthetic check
 (tests/test_optimize_synthetic.py, 64², 60 steps, object perturbed 15 cm / 20°) passes with both:
 object Chamfer 17.0 cm -> 1.8 cm (defaults) and -> 4.7 cm (--paper-lrs), 0% human vertices inside
 (there the human starts at the truth, so the object pose rate, equal in both presets, carries it).

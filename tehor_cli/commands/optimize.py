@@ -71,7 +71,8 @@ def register(app: typer.Typer) -> None:
         smplx = as_path(smplx_dir)
         params = OptimizeParams(
             backend=guidance, sd_model=sd_model, clip_model=None if clip is None else str(clip), steps=steps,
-            lr_object_pose=lr_object_pose, lr_object_depth=lr_object_depth, lr_human_pose=lr_human_pose, lr_gaussians=lr_gaussians, lr_decay=lr_decay,
+            lr_object_pose=lr_object_pose, lr_object_depth=lr_object_depth, lr_human_pose=lr_human_pose,
+            lr_gaussians=lr_gaussians, lr_decay=lr_decay,
             paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
             w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof, relation_depth_prior=relation_depth_prior,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
