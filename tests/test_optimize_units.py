@@ -238,6 +238,22 @@ def test_object_depth_has_its_own_rate(tiny_ws):
     frozen.step()
     frozen.step()
     assert float(frozen.scene.pose.log_depth) == 0.0 and not torch.equal(frozen.scene.pose.t.detach(), t0)
-    p = OptimizeParams()
-    assert effective_lrs(p)["lr_object_depth"] == LR_OBJECT_DEPTH < p.lr_object_pose
+    assert effective_lrs(OptimizeParams())["lr_object_depth"] == LR_OBJECT_DEPTH
     assert effective_lrs(OptimizeParams(paper_lrs=True))["lr_object_depth"] == 1e-2
+
+
+def test_object_depth_moves_in_proportion_to_weak_gradients(tiny_ws):
+    """The object_depth group's Adam eps (1e-2): a weak pull (gradient ~1e-3, like contact's) moves
+    log_depth ~10x less than a strong one; with Adam's default eps both would move at the full rate."""
+    def moved(weight: float, eps: float) -> float:
+        pull = {"pull": lambda lp, fwd, step: weight * (fwd.log_depth - 0.5) ** 2}
+        loop = _loop(ws, lr_object_depth=1e-2, object_depth_eps=eps, extra_terms=pull)
+        for _ in range(3):
+            loop.step()
+        return float(loop.scene.pose.log_depth)
+
+    ws, _ = tiny_ws
+    weak, strong = moved(1e-3, 1e-2), moved(1.0, 1e-2)
+    assert {g["name"]: g["eps"] for g in _loop(ws).opt.param_groups}["object_depth"] == 1e-2
+    assert 0 < weak < 0.2 * strong
+    assert moved(1e-3, 1e-8) > 0.8 * strong  # plain Adam: scale-free

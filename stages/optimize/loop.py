@@ -40,7 +40,10 @@ ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]
 class OptimConfig:
     steps: int = 200
     lr_object_pose: float = 1e-2
-    lr_object_depth: float = 1e-2  # ObjectPose.log_depth (stage default: see OptimizeParams)
+    lr_object_depth: float = 1e-2  # ObjectPose.log_depth (group object_depth)
+    # Adam eps of the object_depth group: gradients well below it move log_depth in proportion to their
+    # size, not at Adam's full rate (docs/departures.md "Object depth rate")
+    object_depth_eps: float = 1e-2
     lr_human_pose: float = 1e-4
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1
@@ -140,7 +143,9 @@ class Optimization:
         self.log = log
         scene.freeze({g for g, lr in config.base_lrs().items() if lr == 0})
         groups = scene.groups()
-        self.opt = torch.optim.Adam([{"params": groups[g], "lr": config.base_lrs()[g], "name": g} for g in GROUPS],
+        eps = {"object_depth": config.object_depth_eps}
+        self.opt = torch.optim.Adam([{"params": groups[g], "lr": config.base_lrs()[g], "name": g,
+                                      **({"eps": eps[g]} if g in eps else {})} for g in GROUPS],
                                     betas=tuple(config.adam_betas))
         self.generator = torch.Generator().manual_seed(int(config.seed))
         self.step_index = 0

@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         clip_model: Path = typer.Option(None, "--clip-model", help="CLIP model folder for --guidance clip"),
         steps: int = typer.Option(200, "--steps", help="optimization steps N"),
         lr_object_pose: float = typer.Option(1e-2, "--lr-object-pose", help="Adam lr of the object R, t, s"),
-        lr_object_depth: float = typer.Option(2.5e-3, "--lr-object-depth",
+        lr_object_depth: float = typer.Option(1e-2, "--lr-object-depth",
                                               help="Adam lr of the object's depth along its viewing rays (log scale)"),
         lr_human_pose: float = typer.Option(1e-3, "--lr-human-pose", help="Adam lr of body pose/shape/orient/transl"),
         lr_gaussians: float = typer.Option(1e-4, "--lr-gaussians", help="Adam lr of the Gaussian attributes"),
