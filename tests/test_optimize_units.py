@@ -243,8 +243,11 @@ def test_object_depth_has_its_own_rate(tiny_ws):
 
 
 def test_object_depth_moves_in_proportion_to_weak_gradients(tiny_ws):
-    """The object_depth group's Adam eps (1e-2): a weak pull (gradient ~1e-3, like contact's) moves
-    log_depth ~10x less than a strong one; with Adam's default eps both would move at the full rate."""
+    """The object_depth group's Adam eps (OptimConfig.object_depth_eps): a weak pull (gradient 3e-4, like
+    contact's) moves log_depth several times less than a strong one; with Adam's default eps both would
+    move at the full rate."""
+    from stages.optimize.loop import OptimConfig
+
     def moved(weight: float, eps: float) -> float:
         pull = {"pull": lambda lp, fwd, step: weight * (fwd.log_depth - 0.5) ** 2}
         loop = _loop(ws, lr_object_depth=1e-2, object_depth_eps=eps, extra_terms=pull)
@@ -253,7 +256,8 @@ def test_object_depth_moves_in_proportion_to_weak_gradients(tiny_ws):
         return float(loop.scene.pose.log_depth)
 
     ws, _ = tiny_ws
-    weak, strong = moved(1e-3, 1e-2), moved(1.0, 1e-2)
-    assert {g["name"]: g["eps"] for g in _loop(ws).opt.param_groups}["object_depth"] == 1e-2
+    eps = OptimConfig().object_depth_eps
+    assert {g["name"]: g["eps"] for g in _loop(ws).opt.param_groups}["object_depth"] == eps
+    weak, strong = moved(3e-4, eps), moved(1.0, eps)
     assert 0 < weak < 0.2 * strong
-    assert moved(1e-3, 1e-8) > 0.8 * strong  # plain Adam: scale-free
+    assert moved(3e-4, 1e-8) > 0.8 * strong  # plain Adam: scale-free

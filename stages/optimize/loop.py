@@ -42,8 +42,8 @@ class OptimConfig:
     lr_object_pose: float = 1e-2
     lr_object_depth: float = 1e-2  # ObjectPose.log_depth (group object_depth)
     # Adam eps of the object_depth group: gradients well below it move log_depth in proportion to their
-    # size, not at Adam's full rate (docs/departures.md "Object depth rate")
-    object_depth_eps: float = 1e-2
+    # size, not at Adam's full rate (docs/departures.md "Object depth: its own Adam group")
+    object_depth_eps: float = 3e-3
     lr_human_pose: float = 1e-4
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1

@@ -17,7 +17,7 @@ so once.
 
 Learning rates: the paper's (1e-2 object pose, 1e-4 human pose/shape, 1e-4 Gaussians) are
 available as ``--paper-lrs``.  The object's depth-scale along its viewing rays (``log_depth``, not in
-the paper) has its own group, rate ``--lr-object-depth`` (1e-2) and Adam eps (1e-2: weak gradients
+the paper) has its own group, rate ``--lr-object-depth`` (1e-2) and Adam eps (3e-3: weak gradients
 move it in proportion).  The defaults raise the human pose/shape rate to 1e-3 and keep the others: with
 1e-4, 200 Adam steps move a joint by at most ~1° and the root by ~2 cm, too little to correct the
 embedded (keypoint-fitted) body.  The synthetic check
@@ -61,7 +61,7 @@ RESUME_FILE = ".tehor-resume/optimize.pt"
 # the paper optimizes the object's whole pose at 1e-2; log_depth (our depth channel) moves at that rate too
 PAPER_LRS = {"lr_object_pose": 1e-2, "lr_object_depth": 1e-2, "lr_human_pose": 1e-4, "lr_gaussians": 1e-4}
 NOVEL_AZIMUTHS = (90.0, 180.0, 270.0)
-LR_OBJECT_DEPTH = 1e-2  # default Adam lr of the object's log depth-scale (group object_depth, eps 1e-2)
+LR_OBJECT_DEPTH = 1e-2  # default Adam lr of the object's log depth-scale (group object_depth, eps 3e-3)
 # params that may differ between an interrupted run and its --resume
 RESUME_FREE = ("steps", "resume", "checkpoint_every")
 
@@ -76,7 +76,7 @@ class OptimizeParams:
     # ObjectPose.log_depth (scale about the camera, invisible to the image): only contact, collision and
     # the relation prior move it.  Plain Adam turns contact's weak gradients (~1e-3) into full-rate steps
     # (hold-both-hands' box slid 13 cm after one hand); its group's eps (OptimConfig.object_depth_eps,
-    # 1e-2) keeps such weak pulls proportional (docs/departures.md "Object depth rate")
+    # 3e-3) keeps such weak pulls proportional (docs/departures.md "Object depth: its own Adam group")
     lr_object_depth: float = LR_OBJECT_DEPTH
     lr_human_pose: float = 1e-3
     lr_gaussians: float = 1e-4
@@ -572,7 +572,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="8",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, rate back to 1e-2
+    version="9",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
