@@ -223,7 +223,7 @@ def test_frozen_groups_cache_matches_uncached_forward_and_object_gradients(tiny_
 def test_object_depth_has_its_own_rate(tiny_ws):
     """log_depth is the object_depth group's alone, at lr_object_depth (logged per step); the paper preset
     moves it at the object pose rate; a 0 rate freezes it while the rest of the pose moves."""
-    from stages.optimize.stage import LR_OBJECT_DEPTH, OptimizeParams, effective_lrs
+    from stages.optimize.stage import OptimizeParams, effective_lrs
 
     ws, _ = tiny_ws
     loop = _loop(ws, lr_object_depth=3e-3, extra_terms={"pull": lambda lp, fwd, step: (fwd.log_depth - 0.5) ** 2})
@@ -238,7 +238,7 @@ def test_object_depth_has_its_own_rate(tiny_ws):
     frozen.step()
     frozen.step()
     assert float(frozen.scene.pose.log_depth) == 0.0 and not torch.equal(frozen.scene.pose.t.detach(), t0)
-    assert effective_lrs(OptimizeParams())["lr_object_depth"] == LR_OBJECT_DEPTH
+    assert effective_lrs(OptimizeParams())["lr_object_depth"] == OptimizeParams().lr_object_depth == 1e-2
     assert effective_lrs(OptimizeParams(paper_lrs=True))["lr_object_depth"] == 1e-2
 
 

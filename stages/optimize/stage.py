@@ -61,7 +61,6 @@ RESUME_FILE = ".tehor-resume/optimize.pt"
 # the paper optimizes the object's whole pose at 1e-2; log_depth (our depth channel) moves at that rate too
 PAPER_LRS = {"lr_object_pose": 1e-2, "lr_object_depth": 1e-2, "lr_human_pose": 1e-4, "lr_gaussians": 1e-4}
 NOVEL_AZIMUTHS = (90.0, 180.0, 270.0)
-LR_OBJECT_DEPTH = 1e-2  # default Adam lr of the object's log depth-scale (group object_depth, eps 3e-3)
 # params that may differ between an interrupted run and its --resume
 RESUME_FREE = ("steps", "resume", "checkpoint_every")
 
@@ -77,7 +76,7 @@ class OptimizeParams:
     # the relation prior move it.  Plain Adam turns contact's weak gradients (~1e-3) into full-rate steps
     # (hold-both-hands' box slid 13 cm after one hand); its group's eps (OptimConfig.object_depth_eps,
     # 3e-3) keeps such weak pulls proportional (docs/departures.md "Object depth: its own Adam group")
-    lr_object_depth: float = LR_OBJECT_DEPTH
+    lr_object_depth: float = 1e-2
     lr_human_pose: float = 1e-3
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1  # final / initial learning rate (exponential decay)
