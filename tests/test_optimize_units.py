@@ -261,3 +261,54 @@ def test_object_depth_moves_in_proportion_to_weak_gradients(tiny_ws):
     weak, strong = moved(3e-4, eps), moved(1.0, eps)
     assert 0 < weak < 0.2 * strong
     assert moved(3e-4, 1e-8) > 0.8 * strong  # plain Adam: scale-free
+
+
+def test_contact_object_grad_scales_only_the_objects_share(tiny_ws):
+    """OptimConfig.contact_object_grad: L_contact's value and its gradient on the body are unchanged, its
+    gradient on the object pose is scaled by the factor (0: contact moves only the body)."""
+    from stages.optimize.losses import LossWeights
+
+    ws, _ = tiny_ws
+    only_contact = LossWeights(rgb=0.0, mask=0.0, appr=0.0, contact=1.0, collision=0.0)
+    grads, values = {}, {}
+    for a in (1.0, 0.25, 0.0):
+        loop = _loop(ws, weights=only_contact, tau=1.0, contact_object_grad=a)
+        terms, _ = loop.losses(loop.scene.forward(), 0)
+        loop.total(terms).backward()
+        sc = loop.scene
+        values[a] = float(terms["contact"].detach())
+        grads[a] = (sc.pose.t.grad.clone(), sc.pose.log_depth.grad.clone(), sc.params.pose.grad.clone())
+    assert values[1.0] > 0 and values[0.25] == pytest.approx(values[1.0]) and values[0.0] == pytest.approx(values[1.0])
+    assert grads[1.0][0].abs().sum() > 0 and grads[1.0][1].abs() > 0
+    for k in (0, 1):
+        torch.testing.assert_close(grads[0.25][k], 0.25 * grads[1.0][k])
+        assert grads[0.0][k].abs().sum() == 0
+    for a in (0.25, 0.0):
+        torch.testing.assert_close(grads[a][2], grads[1.0][2])
+
+
+def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
+    """None (auto): 0.1 when init-object placed the depth from the human contact, else the paper's 1;
+    an explicit value wins; negative values are a usage error."""
+    from stages.base import UsageError
+    from stages.optimize.stage import (
+        CONTACT_OBJECT_GRAD_SAME_BODY,
+        OptimizeParams,
+        _depth_source,
+        _validate,
+        contact_object_grad,
+    )
+
+    auto = OptimizeParams()
+    assert contact_object_grad(auto, "human contact") == CONTACT_OBJECT_GRAD_SAME_BODY == 0.1
+    assert contact_object_grad(auto, "human contact + floor") == 0.1
+    for source in (None, "size prior", "depth model", "floor", "size prior + near right hand"):
+        assert contact_object_grad(auto, source) == 1.0
+    assert contact_object_grad(OptimizeParams(contact_object_grad=0.5), "human contact") == 0.5
+    pose = tmp_path / "pose.json"
+    pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1, "depth_source": "human contact"}')
+    assert _depth_source(pose) == "human contact"
+    pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1}')
+    assert _depth_source(pose) is None and _depth_source(tmp_path / "missing.json") is None
+    with pytest.raises(UsageError, match="--contact-object-grad"):
+        _validate(OptimizeParams(contact_object_grad=-1.0))

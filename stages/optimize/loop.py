@@ -51,6 +51,9 @@ class OptimConfig:
     tau: float = 0.10
     tau_start: float | None = None  # coarse-to-fine contact threshold (m): see contact_tau()
     tau_anneal: float = 0.5  # share of the steps over which τ goes from tau_start to tau
+    # scale of L_contact's gradient on the object (1: the paper's; the value and the gradient on the body
+    # are unchanged): how far contact moves the object rather than the body
+    contact_object_grad: float = 1.0
     sdf_every: int = 10
     sdf_resolution: int = 32
     collision_reduction: str = "mean"
@@ -251,7 +254,11 @@ class Optimization:
         with self.timer("losses"):
             if w.contact > 0 and bool(self.contact_mask.any()):
                 tau = self.config.contact_tau(step)
-                terms["contact"] = contact_loss(fwd.human.means[self.contact_mask], fwd.object.means, tau)
+                obj = fwd.object.means
+                a = float(self.config.contact_object_grad)
+                if a != 1.0:  # same value; the gradient on the object scaled by a
+                    obj = a * obj + (1.0 - a) * obj.detach()
+                terms["contact"] = contact_loss(fwd.human.means[self.contact_mask], obj, tau)
                 info["tau"] = tau
             if w.collision > 0 and self.human_sdf_builder is not None:
                 obj_pts = self.scene.object_points(fwd)

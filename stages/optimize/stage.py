@@ -27,7 +27,10 @@ object Chamfer 17.0 cm -> 1.8 cm (defaults) and -> 4.7 cm (--paper-lrs), 0% huma
 
 Contact-dependent option (docs/departures.md "Optimizer defaults"): captions without contact parts
 can optimize the object pose at ``lr_object_pose_noncontact`` (default None = ``lr_object_pose``).  ``tau_start`` enables a
-coarse-to-fine contact τ (off by default: no measured gain).
+coarse-to-fine contact τ (off by default: no measured gain).  ``contact_object_grad`` scales L_contact's
+gradient on the object: by default 0.1 when init-object took the object's depth from the human contact
+(then contact moves mostly the body, the less certain side), else 1 (docs/departures.md "Contact moves
+the body after a contact init").
 
 Resume: every ``--checkpoint-every`` steps and on Ctrl-C the state is saved to
 ``.tehor-resume/optimize.pt`` in the workspace (scratch, outside the atomic outputs);
@@ -116,6 +119,10 @@ class OptimizeParams:
     # synthetic scenes (40 steps, 128²) 0.5 m gave no measurable gain (see docs/departures.md).
     tau_start: float | None = None
     tau_anneal: float = 0.5  # share of the steps over which τ anneals
+    # scale of L_contact's gradient on the object; None = auto: CONTACT_OBJECT_GRAD_SAME_BODY when
+    # init-object took the object's depth from the contacting parts (object/pose.json depth_source
+    # "human contact ..."), else 1 (the paper's) — docs/departures.md "Contact moves the body after a contact init"
+    contact_object_grad: float | None = None
     guidance_scale: float = 15.0
     t_min: float = 0.02
     t_max: float = 0.98
@@ -174,6 +181,8 @@ def _validate(p: OptimizeParams) -> None:
     for name in ("w_rgb", "w_mask", "w_appr", "w_contact", "w_collision", "w_relation", "w_relation_contact"):
         if not getattr(p, name) >= 0:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
+    if p.contact_object_grad is not None and not p.contact_object_grad >= 0:
+        raise UsageError(f"optimize --contact-object-grad {p.contact_object_grad}: must be >= 0")
     if p.relation not in ("auto", "on", "off"):
         raise UsageError(f"optimize --relation {p.relation}: choose auto, on or off")
     if p.relation_depth_prior < 0:
@@ -206,6 +215,28 @@ def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
     return lrs
 
 
+# L_contact's object-side gradient scale when init-object placed the object's depth from the same fitted
+# body's contacting parts: contact then holds no depth evidence the object lacks, and the limbs are the
+# less certain side (docs/departures.md "Contact moves the body after a contact init")
+CONTACT_OBJECT_GRAD_SAME_BODY = 0.1
+
+
+def _depth_source(path: Path) -> str | None:
+    try:
+        value = json.loads(Path(path).read_text()).get("depth_source")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, str) else None
+
+
+def contact_object_grad(p: OptimizeParams, depth_source: str | None) -> float:
+    """``p.contact_object_grad`` when set, else :data:`CONTACT_OBJECT_GRAD_SAME_BODY` for an object whose
+    depth init-object took from the human contact, else 1.0."""
+    if p.contact_object_grad is not None:
+        return float(p.contact_object_grad)
+    return CONTACT_OBJECT_GRAD_SAME_BODY if depth_source and "human contact" in depth_source else 1.0
+
+
 def relation_weight(p: OptimizeParams, relations: list[dict], contact: bool) -> float:
     """Weight of L_relation: 0 without relations, ``w_relation_contact`` when the caption names contact
     parts, else ``w_relation``."""
@@ -231,6 +262,7 @@ class Loaded:
     caption: dict
     camera: object
     canon_bounds: tuple[torch.Tensor, torch.Tensor] | None
+    object_depth_source: str | None = None  # object/pose.json "depth_source" (init-object), if any
 
 
 def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded:
@@ -308,7 +340,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
                       object_mask=f(_resize(om.astype(np.float32), W, H)), background=f(_resize(bg, W, H)),
                       K=cam_s.K, novel_background=f(_resize(bg, novel, novel)),
                       prompt=str(caption.get("holistic") or caption.get("description") or ""), contact_parts=[str(c) for c in contact])
-    return Loaded(scene, targets, caption, cam_s, bounds)
+    return Loaded(scene, targets, caption, cam_s, bounds, _depth_source(ctx.input("object/pose.json")))
 
 
 # ---- extra terms ------------------------------------------------------------------------------
@@ -496,7 +528,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
-                         tau_anneal=p.tau_anneal, sdf_every=p.sdf_every,
+                         tau_anneal=p.tau_anneal, contact_object_grad=contact_object_grad(p, loaded.object_depth_source), sdf_every=p.sdf_every,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}
@@ -559,6 +591,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
             "relations_left_to_contact": [r["relation"] for r in by_contact], "relation_dof": p.relation_dof,
             "relation_weight": weights.relation,
             "contact_tau": {"start": p.tau_start, "final": p.tau, "anneal": p.tau_anneal},
+            "contact_object_grad": config.contact_object_grad, "object_depth_source": loaded.object_depth_source,
             "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
             "final": {k: round(v, 6) for k, v in last.items() if k in ("total", "rgb", "mask", "appr", "contact",
                                                                         "collision", "relation")},
@@ -571,7 +604,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="9",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3
+    version="10",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

@@ -48,6 +48,9 @@ def register(app: typer.Typer) -> None:
         tau_start: float = typer.Option(None, "--tau-start", help="coarse-to-fine: initial contact τ (m), annealed to "
                                         "--tau (default: off, the paper's fixed τ)"),
         tau_anneal: float = typer.Option(0.5, "--tau-anneal", help="share of the steps over which τ anneals"),
+        contact_object_grad: float = typer.Option(None, "--contact-object-grad",
+                                                  help="scale of L_contact's gradient on the object, >= 0 (default: 0.1 "
+                                                  "when init-object set the depth from the human contact, else 1)"),
         guidance_scale: float = typer.Option(15.0, "--guidance-scale", help="classifier-free guidance scale (SDS)"),
         t_min: float = typer.Option(0.02, "--t-min", help="smallest SDS noise level (fraction of T)"),
         t_max: float = typer.Option(0.98, "--t-max", help="largest SDS noise level (fraction of T)"),
@@ -76,7 +79,7 @@ def register(app: typer.Typer) -> None:
             paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
             w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof, relation_depth_prior=relation_depth_prior,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
-            tau_start=tau_start, tau_anneal=tau_anneal,
+            tau_start=tau_start, tau_anneal=tau_anneal, contact_object_grad=contact_object_grad,
             guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
             upper_body_prob=upper_body_prob, resolution=resolution, renderer=renderer, seed=seed,
             sdf_every=sdf_every, checkpoint_every=checkpoint_every, resume=resume,
