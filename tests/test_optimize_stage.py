@@ -220,6 +220,37 @@ def test_relation_prior_is_integrated(ws, tmp_path):
     assert "relation" in (out / "optimize/losses.csv").read_text().splitlines()[0]
 
 
+def test_relation_prior_measures_against_the_fitted_body(ws):
+    """relation_term(body_out=fit): the relations are measured against the given (init-human) body, so a
+    body the image terms have moved meanwhile changes nothing; without it, the current body counts."""
+    from stages.optimize.loop import OptimConfig, Optimization
+    from stages.optimize.losses import LossWeights
+    from stages.optimize.stage import OptimizeParams, load_inputs, relation_term
+
+    rels = [{"relation": "holding", "subject": ["right hand"], "confidence": 1.0, "mode": "any"}]
+    loaded = load_inputs(StageContext(ws=ws, out=ws / "unused", stage="optimize"), OptimizeParams(), SIZE)
+    with torch.no_grad():
+        loaded.scene.pose.t += torch.tensor([-0.3, 0.0, 0.0])  # "holding" violated
+        fit = loaded.scene.body.forward(loaded.scene.params)
+    weights = LossWeights(rgb=0, mask=0, appr=0, contact=0, collision=0, relation=1.0)
+    values = {}
+    for name, body_out in (("fit", fit), ("current", None)):
+        loop = Optimization(loaded.scene, loaded.targets, OptimConfig(weights=weights),
+                            extra_terms={"relation": relation_term(rels, loaded.canon_bounds, "depth", body_out=body_out)})
+        before = float(loop.losses(loop.scene.forward(), 0)[0]["relation"].detach())
+        with torch.no_grad():  # the image terms bend the right arm meanwhile
+            saved = loop.scene.params.pose.clone()
+            loop.scene.params.pose += 0.3
+        terms, _ = loop.losses(loop.scene.forward(), 0)
+        terms["relation"].backward()
+        values[name] = (before, float(terms["relation"].detach()))
+        assert loop.scene.pose.log_depth.grad.abs() > 0 and loop.scene.params.pose.grad is None
+        with torch.no_grad():
+            loop.scene.params.pose.copy_(saved)
+    assert values["fit"][0] > 0 and values["fit"][1] == pytest.approx(values["fit"][0])
+    assert values["current"][0] == pytest.approx(values["fit"][0]) and values["current"][1] != pytest.approx(values["current"][0])
+
+
 def test_image_terms_leave_the_depth_scale_alone(ws):
     """log_depth is the direction the image cannot see: the front-view terms give it no gradient (Adam
     would turn their filter-level residue into full-size steps along the viewing rays)."""

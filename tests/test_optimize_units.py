@@ -301,7 +301,7 @@ def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
 
     auto = OptimizeParams()
     assert contact_object_grad(auto, "human contact") == CONTACT_OBJECT_GRAD_SAME_BODY == 0.1
-    assert contact_object_grad(auto, "human contact + floor") == 0.1
+    assert contact_object_grad(auto, "human contact + floor") == contact_object_grad(auto, "mirrored contact") == 0.1
     for source in (None, "size prior", "depth model", "floor", "size prior + near right hand"):
         assert contact_object_grad(auto, source) == 1.0
     assert contact_object_grad(OptimizeParams(contact_object_grad=0.5), "human contact") == 0.5

@@ -120,8 +120,8 @@ class OptimizeParams:
     tau_start: float | None = None
     tau_anneal: float = 0.5  # share of the steps over which τ anneals
     # scale of L_contact's gradient on the object; None = auto: CONTACT_OBJECT_GRAD_SAME_BODY when
-    # init-object took the object's depth from the contacting parts (object/pose.json depth_source
-    # "human contact ..."), else 1 (the paper's) — docs/departures.md "Contact moves the body after a contact init"
+    # init-object took the object's depth from the contacting parts (CONTACT_DEPTH_SOURCES), else 1 (the
+    # paper's) — docs/departures.md "Contact moves the body after a contact init"
     contact_object_grad: float | None = None
     guidance_scale: float = 15.0
     t_min: float = 0.02
@@ -219,6 +219,9 @@ def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
 # body's contacting parts: contact then holds no depth evidence the object lacks, and the limbs are the
 # less certain side (docs/departures.md "Contact moves the body after a contact init")
 CONTACT_OBJECT_GRAD_SAME_BODY = 0.1
+# init-object's depth sources (object/pose.json "depth_source", stages/object/depth_cues.py) that come from
+# the fitted body's contacting parts; a source may carry a suffix ("human contact + floor")
+CONTACT_DEPTH_SOURCES = ("human contact", "mirrored contact")
 
 
 def _depth_source(path: Path) -> str | None:
@@ -231,10 +234,11 @@ def _depth_source(path: Path) -> str | None:
 
 def contact_object_grad(p: OptimizeParams, depth_source: str | None) -> float:
     """``p.contact_object_grad`` when set, else :data:`CONTACT_OBJECT_GRAD_SAME_BODY` for an object whose
-    depth init-object took from the human contact, else 1.0."""
+    depth init-object took from the contacting parts (:data:`CONTACT_DEPTH_SOURCES`), else 1.0."""
     if p.contact_object_grad is not None:
         return float(p.contact_object_grad)
-    return CONTACT_OBJECT_GRAD_SAME_BODY if depth_source and "human contact" in depth_source else 1.0
+    from_contact = bool(depth_source) and any(src in depth_source for src in CONTACT_DEPTH_SOURCES)
+    return CONTACT_OBJECT_GRAD_SAME_BODY if from_contact else 1.0
 
 
 def relation_weight(p: OptimizeParams, relations: list[dict], contact: bool) -> float:
@@ -345,7 +349,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
 
 # ---- extra terms ------------------------------------------------------------------------------
 
-def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior: float = 0.0):
+def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior: float = 0.0, body_out=None):
     """The L_relation extra term: returns (total, {"rel_<relation>": unweighted term}) so every
     applied relation gets its own losses.csv column / losses.png panel.
 
@@ -353,7 +357,12 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
     ``e^(log_depth - sg(log_depth))`` (value 1, so the pose is unchanged) with everything else
     detached: its only gradient is on ``log_depth``, the object's depth along its viewing rays, which
     the image terms cannot see; the body is detached; ``depth_prior * log_depth^2`` is added (logged as
-    ``rel_depth_prior``).  ``dof="full"``: gradients on every pose and body parameter."""
+    ``rel_depth_prior``).  ``body_out`` (a ``BodyOutput``; with ``dof="depth"``): the body the relations are
+    measured against instead of the current one — the stage passes init-human's fit, because the image terms
+    move the head and limbs by several degrees during optimize and the relation would chase them (look-at:
+    the fitted gaze left the 10° cone by step 5, then the term pulled the ball 8 cm along its ray;
+    docs/departures.md "Relation prior against the fitted body").  ``dof="full"``: gradients on every pose
+    and body parameter, the current body."""
     import dataclasses
 
     from stages.core.guidance import relations as rel
@@ -362,6 +371,12 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
     lo, hi = bounds
     needs_points = any(r.get("relation") in rel.SEAT_RELATIONS for r in relations)
 
+    def detached(out):
+        return dataclasses.replace(out, **{f.name: getattr(out, f.name).detach() for f in dataclasses.fields(out)
+                                           if isinstance(getattr(out, f.name), torch.Tensor)})
+
+    fixed_body = detached(body_out) if body_out is not None and dof == "depth" else None
+
     def term(loop: Optimization, fwd, step: int):
         points = loop.scene.object_points(fwd) if needs_points else None
         body_out, R, t, s = fwd.body, fwd.R, fwd.t, fwd.s
@@ -369,9 +384,7 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
             k = depth_gate(fwd.log_depth)
             R, t, s = R.detach(), t.detach() * k, s.detach() * k
             points = None if points is None else points.detach() * k
-            body_out = dataclasses.replace(body_out, **{f.name: getattr(body_out, f.name).detach()
-                                                        for f in dataclasses.fields(body_out)
-                                                        if isinstance(getattr(body_out, f.name), torch.Tensor)})
+            body_out = fixed_body if fixed_body is not None else detached(body_out)
         box = rel.object_box(lo, hi, R, t, s)
         geom = rel.relation_geometry(loop.scene.body, body_out, box, object_points=points)
         total, terms = rel.total_relation_loss(relations, geom)
@@ -533,7 +546,12 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}
     if relations:
-        extra["relation"] = relation_term(relations, loaded.canon_bounds, p.relation_dof, p.relation_depth_prior)
+        init_body = None
+        if p.relation_dof == "depth":  # the body init-human fitted (before any resume), see relation_term
+            with torch.no_grad():
+                init_body = loaded.scene.body.forward(loaded.scene.params)
+        extra["relation"] = relation_term(relations, loaded.canon_bounds, p.relation_dof, p.relation_depth_prior,
+                                          body_out=init_body)
         ctx.log.info("optimize: relation prior (--relation %s, weight %g): %s", p.relation, weights.relation,
                      ", ".join(f"{r['relation']}({'/'.join(r.get('subject') or [])})" for r in relations))
     elif p.relation != "off":
@@ -604,7 +622,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="10",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad
+    version="11",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad; 11: relations against the fit
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
