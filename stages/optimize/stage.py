@@ -541,7 +541,8 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
-                         tau_anneal=p.tau_anneal, contact_object_grad=contact_object_grad(p, loaded.object_depth_source), sdf_every=p.sdf_every,
+                         tau_anneal=p.tau_anneal, contact_object_grad=contact_object_grad(p, loaded.object_depth_source),
+                         sdf_every=p.sdf_every,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}
@@ -622,7 +623,9 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 
 STAGE = Stage(
     name="optimize",
-    version="11",  # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad; 11: relations against the fit
+    # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad;
+    # 11: relations measured against init-human's fit
+    version="11",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
