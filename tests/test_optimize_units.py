@@ -291,10 +291,10 @@ def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
     """None (auto): 0.1 when init-object placed the depth from the human contact, else the paper's 1;
     an explicit value wins; negative values are a usage error."""
     from stages.base import UsageError
+    from stages.object.pose import load_depth_source as _depth_source
     from stages.optimize.stage import (
         CONTACT_OBJECT_GRAD_SAME_BODY,
         OptimizeParams,
-        _depth_source,
         _validate,
         contact_object_grad,
     )

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+HUMAN_CONTACT, MIRRORED_CONTACT = "human contact", "mirrored contact"  # the sources from the contact parts
 OCCLUSION_SIZE = 128  # longest side (pixels) of the maps the occlusion test renders
 OCCLUSION_MARGIN_M = 0.03  # depth differences below this are no evidence either way
 OCCLUSION_GAIN = 0.05  # the mirrored depth must lower the violation fraction by at least this much
@@ -109,6 +110,12 @@ def mentions_floor(text: str | None) -> bool:
     return bool(text) and FLOOR_TEXT.search(text) is not None
 
 
+def from_contact(source: str | None) -> bool:
+    """Whether a :class:`DepthChoice` source (as stored in pose.json, suffixes such as " + floor" included)
+    took the depth from the contact parts."""
+    return bool(source) and source.split(" + ")[0] in (HUMAN_CONTACT, MIRRORED_CONTACT)
+
+
 def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, obj_mask: np.ndarray,
                  human_mask: np.ndarray | None, human, centre_z: float, *, on_floor: bool = False,
                  fit_iou: float = 1.0) -> DepthChoice:
@@ -127,11 +134,11 @@ def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, ob
     zc = human.contact_depth()
     cands: list[tuple[str, float]] = []
     if zc is not None:
-        cands.append(("human contact", zc / centre_z))
+        cands.append((HUMAN_CONTACT, zc / centre_z))
         if human.root is not None:
             zm = 2.0 * float(human.root[2]) - zc
             if zm > 0.1:
-                cands.append(("mirrored contact", zm / centre_z))
+                cands.append((MIRRORED_CONTACT, zm / centre_z))
     k, source = (cands[0][1], cands[0][0]) if cands else (1.0, "size prior")
     h, w = obj_mask.shape
     if len(cands) > 1 and human_mask is not None:
@@ -143,8 +150,8 @@ def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, ob
             od = render_mesh(kk * obj_verts, obj_faces, Ks, sw, sh).depth
             scores[name] = occlusion_violation(od, hd, om, hm)
         info["occlusion_violation"] = {n: round(v, 4) for n, v in scores.items()}
-        if scores["mirrored contact"] < scores["human contact"] - OCCLUSION_GAIN:
-            k, source = dict(cands)["mirrored contact"], "mirrored contact"
+        if scores[MIRRORED_CONTACT] < scores[HUMAN_CONTACT] - OCCLUSION_GAIN:
+            k, source = dict(cands)[MIRRORED_CONTACT], MIRRORED_CONTACT
     if zc is None and not on_floor and human.near_vertices:
         c = obj_verts.mean(0)
         near = human.nearest_part_depth(K, (K @ c)[:2] / max(float(c[2]), 1e-6))

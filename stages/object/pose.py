@@ -55,6 +55,16 @@ def load_object_pose(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
     return R, t, s
 
 
+def load_depth_source(path: Path) -> str | None:
+    """pose.json's ``depth_source`` (init-object's, e.g. "human contact + floor"), or None when the file
+    has none or cannot be read (:func:`load_object_pose` reports a bad file)."""
+    try:
+        value = json.loads(Path(path).read_text()).get("depth_source")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, str) else None
+
+
 def _check_pose(R: np.ndarray, t: np.ndarray, s: float, name: str) -> None:
     if not (np.isfinite(R).all() and np.isfinite(t).all() and math.isfinite(s)):
         raise PoseFileError(f"{name}: pose contains NaN or Inf")

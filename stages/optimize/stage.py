@@ -120,7 +120,7 @@ class OptimizeParams:
     tau_start: float | None = None
     tau_anneal: float = 0.5  # share of the steps over which τ anneals
     # scale of L_contact's gradient on the object; None = auto: CONTACT_OBJECT_GRAD_SAME_BODY when
-    # init-object took the object's depth from the contacting parts (CONTACT_DEPTH_SOURCES), else 1 (the
+    # init-object took the object's depth from the contacting parts (depth_cues.from_contact), else 1 (the
     # paper's) — docs/departures.md "Contact moves the body after a contact init"
     contact_object_grad: float | None = None
     guidance_scale: float = 15.0
@@ -219,26 +219,16 @@ def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
 # body's contacting parts: contact then holds no depth evidence the object lacks, and the limbs are the
 # less certain side (docs/departures.md "Contact moves the body after a contact init")
 CONTACT_OBJECT_GRAD_SAME_BODY = 0.1
-# init-object's depth sources (object/pose.json "depth_source", stages/object/depth_cues.py) that come from
-# the fitted body's contacting parts; a source may carry a suffix ("human contact + floor")
-CONTACT_DEPTH_SOURCES = ("human contact", "mirrored contact")
-
-
-def _depth_source(path: Path) -> str | None:
-    try:
-        value = json.loads(Path(path).read_text()).get("depth_source")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return value if isinstance(value, str) else None
 
 
 def contact_object_grad(p: OptimizeParams, depth_source: str | None) -> float:
     """``p.contact_object_grad`` when set, else :data:`CONTACT_OBJECT_GRAD_SAME_BODY` for an object whose
-    depth init-object took from the contacting parts (:data:`CONTACT_DEPTH_SOURCES`), else 1.0."""
+    depth init-object took from the contacting parts (``depth_cues.from_contact``), else 1.0."""
+    from stages.object.depth_cues import from_contact
+
     if p.contact_object_grad is not None:
         return float(p.contact_object_grad)
-    from_contact = bool(depth_source) and any(src in depth_source for src in CONTACT_DEPTH_SOURCES)
-    return CONTACT_OBJECT_GRAD_SAME_BODY if from_contact else 1.0
+    return CONTACT_OBJECT_GRAD_SAME_BODY if from_contact(depth_source) else 1.0
 
 
 def relation_weight(p: OptimizeParams, relations: list[dict], contact: bool) -> float:
@@ -275,7 +265,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
     from stages.core.body.params import BodyParams
     from stages.core.camera import Camera
     from stages.core.ply import read_ply
-    from stages.object.pose import PoseFileError, load_object_pose
+    from stages.object.pose import PoseFileError, load_depth_source, load_object_pose
     from stages.optimize.scene import Scene
 
     caption = ctx.read_json("caption.json")
@@ -344,7 +334,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
                       object_mask=f(_resize(om.astype(np.float32), W, H)), background=f(_resize(bg, W, H)),
                       K=cam_s.K, novel_background=f(_resize(bg, novel, novel)),
                       prompt=str(caption.get("holistic") or caption.get("description") or ""), contact_parts=[str(c) for c in contact])
-    return Loaded(scene, targets, caption, cam_s, bounds, _depth_source(ctx.input("object/pose.json")))
+    return Loaded(scene, targets, caption, cam_s, bounds, load_depth_source(ctx.input("object/pose.json")))
 
 
 # ---- extra terms ------------------------------------------------------------------------------
@@ -363,19 +353,12 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
     the fitted gaze left the 10° cone by step 5, then the term pulled the ball 8 cm along its ray;
     docs/departures.md "Relation prior against the fitted body").  ``dof="full"``: gradients on every pose
     and body parameter, the current body."""
-    import dataclasses
-
     from stages.core.guidance import relations as rel
     from stages.optimize.pose import depth_gate
 
     lo, hi = bounds
     needs_points = any(r.get("relation") in rel.SEAT_RELATIONS for r in relations)
-
-    def detached(out):
-        return dataclasses.replace(out, **{f.name: getattr(out, f.name).detach() for f in dataclasses.fields(out)
-                                           if isinstance(getattr(out, f.name), torch.Tensor)})
-
-    fixed_body = detached(body_out) if body_out is not None and dof == "depth" else None
+    fixed_body = body_out.detach() if body_out is not None and dof == "depth" else None
 
     def term(loop: Optimization, fwd, step: int):
         points = loop.scene.object_points(fwd) if needs_points else None
@@ -384,7 +367,7 @@ def relation_term(relations: list[dict], bounds, dof: str = "depth", depth_prior
             k = depth_gate(fwd.log_depth)
             R, t, s = R.detach(), t.detach() * k, s.detach() * k
             points = None if points is None else points.detach() * k
-            body_out = fixed_body if fixed_body is not None else detached(body_out)
+            body_out = fixed_body if fixed_body is not None else body_out.detach()
         box = rel.object_box(lo, hi, R, t, s)
         geom = rel.relation_geometry(loop.scene.body, body_out, box, object_points=points)
         total, terms = rel.total_relation_loss(relations, geom)

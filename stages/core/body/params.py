@@ -112,3 +112,7 @@ class BodyOutput:
 
     def __iter__(self):
         return iter(getattr(self, f.name) for f in fields(self))
+
+    def detach(self) -> "BodyOutput":
+        """The same posed body with every tensor detached (None fields stay None)."""
+        return BodyOutput(*(None if v is None else v.detach() for v in self))
