@@ -13,8 +13,14 @@ non-contact scenes:
 The issue's checks are evaluated and printed (PASS/FAIL); the exit code is 0 either way (a
 benchmark reports, it does not gate).
 
+``--body gt`` (the oracle-body run): init-human imports each scene's ground-truth body
+(``--body-params gt/body.npz``) instead of fitting it; everything else is the same.  It separates
+what init-object / optimize / to-mesh do from the error of the monocular body fit and writes
+``docs/results_gt_body.{json,md}`` (no picture), workspaces under ``.cache/bench_hoi_gt_body``.
+
     .venv/bin/python bench/hoi.py                      # 15 scenes (all scenarios; contact ones twice), 512²
     .venv/bin/python bench/hoi.py --size 256 --steps 100 --scenes 12
+    .venv/bin/python bench/hoi.py --size 256 --steps 80 --scenes 12 --body gt
 """
 
 from __future__ import annotations
@@ -98,7 +104,7 @@ def _fmt(v) -> str:
 
 def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     lines = [
-        "# Synthetic HOI benchmark (`make bench-hoi`)",
+        "# Synthetic HOI benchmark (`make bench-hoi`)" + (", ground-truth body" if meta.get("body") == "gt" else ""),
         "",
         f"{meta['n_scenes']} seeded synthetic scenes (`stages.synth`), {meta['size']}² images, embedded (offline, CPU) "
         f"backends, optimize steps: {meta['steps'] or 'stage default'}; generated {meta['date']} in "
@@ -106,7 +112,9 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
         "Metrics as in the paper (section 4.2), root-aligned: CD in cm (sum of both directed mean distances, "
         "10k surface samples), Contact = F1 of human vertices within 5 cm of the object, Collision = % of "
         "human vertices inside the object.  *Before optim.* is the state the init stages produce "
-        "(keypoint fit + weight-free object pose search).",
+        + ("(**the ground-truth body**, imported by init-human, + weight-free object pose search): the oracle-body "
+           "run, which leaves out the error of the monocular body fit." if meta.get("body") == "gt" else
+           "(keypoint fit + weight-free object pose search)."),
         f"Stage settings changed from their defaults: {meta.get('stage_overrides') or 'none'}"
         + ("" if meta.get("complete", True) else "  **(partial run: not every scene has finished)**"),
         "",
@@ -139,7 +147,9 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
               "|" + "---|" * len(stage_names),
               "| " + " | ".join(f"{statistics.median([r['seconds'][k] for r in rows if k in r.get('seconds', {})]):.1f}"
                                 for k in stage_names) + " |"]
-    lines += ["", "![input | before | after | turntable frame](images/hoi_example.png)", ""]
+    if meta.get("body") != "gt":
+        lines += ["", "![input | before | after | turntable frame](images/hoi_example.png)"]
+    lines += [""]
     return "\n".join(lines)
 
 
@@ -148,12 +158,17 @@ def main() -> int:
     ap.add_argument("--scenes", type=int, default=15, help="number of scenes (>= 12 for the report)")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--steps", type=int, default=None, help="optimize steps (default: the stage's default)")
-    ap.add_argument("--work", type=Path, default=ROOT / ".cache" / "bench_hoi", help="scenes and workspaces")
+    ap.add_argument("--body", choices=("fit", "gt"), default="fit",
+                    help="fit: init-human fits the body (the pipeline); gt: it imports the scene's ground-truth body")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="scenes and workspaces (default .cache/bench_hoi, or .cache/bench_hoi_gt_body with --body gt)")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs", help="where results.{json,md} and images/ go")
     ap.add_argument("--force", action="store_true", help="rerun every stage")
     ap.add_argument("--fit-starts", type=int, default=None, help="init-human multi-start count (default: the stage's)")
     ap.add_argument("--fit-steps", type=int, default=None, help="init-human final fit steps (default: the stage's)")
     args = ap.parse_args()
+    if args.work is None:
+        args.work = ROOT / ".cache" / ("bench_hoi_gt_body" if args.body == "gt" else "bench_hoi")
     extra = {"init-human": {k: v for k, v in (("starts", args.fit_starts), ("steps", args.fit_steps)) if v is not None}}
 
     from stages.synth.recipes import CONTACT
@@ -174,10 +189,10 @@ def main() -> int:
             row |= {"group": "contact" if scene.info["contact_scenario"] else "non-contact",
                     "object": scene.info["object_word"], "seconds": {"generate": time.perf_counter() - t}}
             run = run_pipeline_on_scene(folder / "scene", folder / "ws", optimize_steps=args.steps, force=args.force,
-                                        extra=extra)
+                                        extra=scene_extra(extra, folder / "scene", args.body))
             row["seconds"] |= run.seconds
             row["before"], row["after"] = run.before, run.after
-            if not picture_done and row["group"] == "contact" and run.before and run.after:
+            if args.body == "fit" and not picture_done and row["group"] == "contact" and run.before and run.after:
                 write_picture(folder, scene, args.docs / "images" / "hoi_example.png")
                 picture_done = True
         except Exception as e:  # keep benchmarking the other scenes; the row records the failure
@@ -189,19 +204,28 @@ def main() -> int:
     return 0
 
 
+def scene_extra(extra: dict, scene_dir: Path, body: str) -> dict:
+    """The stage overrides for one scene: ``--body gt`` makes init-human import ``gt/body.npz``."""
+    if body != "gt":
+        return extra
+    return {**extra, "init-human": {**extra.get("init-human", {}), "backend": "import",
+                                    "body_params": scene_dir / "gt" / "body.npz"}}
+
+
 def report(rows: list[dict], args, total_s: float, extra: dict, final: bool) -> None:
-    """Write docs/results.{json,md} for the rows so far (after every scene, so a stopped run keeps its results)."""
+    """Write docs/results[_gt_body].{json,md} for the rows so far (after every scene, so a stopped run keeps its results)."""
     summary = summarize(rows)
     chk = checks(summary)
     meta = {"n_scenes": len(rows), "size": args.size, "steps": args.steps, "date": time.strftime("%Y-%m-%d %H:%M"),
             "total_s": total_s, "machine": f"{os.cpu_count()} CPU cores (shared)", "stage_overrides": extra,
-            "complete": final}
+            "body": args.body, "complete": final}
+    stem = "results_gt_body" if args.body == "gt" else "results"
     args.docs.mkdir(parents=True, exist_ok=True)
-    (args.docs / "results.json").write_text(json.dumps(
+    (args.docs / f"{stem}.json").write_text(json.dumps(
         {"meta": meta, "summary": summary, "checks": [{"check": d, "passed": ok, "values": v} for d, ok, v in chk],
          "scenes": rows}, indent=2, default=float) + "\n")
     md = markdown(summary, rows, chk, meta)
-    (args.docs / "results.md").write_text(md)
+    (args.docs / f"{stem}.md").write_text(md)
     if final:
         print(md)
 

@@ -145,12 +145,14 @@ def gather_inputs(stage: Stage, ws: Path, params: Any, manifest: Manifest) -> di
 
 
 def cache_key(stage: Stage, backend: str, params: dict, inputs: dict) -> str:
+    """Hash of what a stage's outputs depend on.  Unset (None) params are left out, so a new optional
+    parameter does not make every existing workspace's record stale."""
     return json_sha256(
         {
             "stage": stage.name,
             "version": stage.version,
             "backend": backend,
-            "params": params,
+            "params": {k: v for k, v in params.items() if v is not None},
             "inputs": {k: v["sha256"] for k, v in sorted(inputs.items())},
         }
     )

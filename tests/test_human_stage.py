@@ -167,3 +167,63 @@ def test_caption_hints_the_pose_family_and_bad_families_are_usage_errors(tmp_pat
     assert '"pose_family": "' in manifest
     with pytest.raises(UsageError, match="pose-starts"):
         run_stage(STAGE, ws, HumanParams(keypoints=files["keypoints"], pose_starts="standing,flying", **TINY))
+
+
+def test_body_params_imports_a_tehor_body_and_skips_the_fit(tmp_path, person, anny_body):
+    from stages.core.body import BodyParams
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    ws, files = _workspace(tmp_path, person)
+    given = person["params"]
+    src = tmp_path / "gt_body.npz"
+    given.save(src)
+    run_stage(STAGE, ws, HumanParams(body_params=src, mask=files["mask"], **TINY))  # no keypoints: no fit
+    got = BodyParams.load(ws / "human/body.npz")
+    for k in ("pose", "shape", "global_orient", "transl"):
+        assert torch.equal(getattr(got, k), getattr(given, k).float()), k
+    manifest = json.dumps(json.loads((ws / "manifest.json").read_text()))
+    assert "imported gt_body.npz (anny)" in manifest
+    rec = json.loads((ws / "human/keypoints.json").read_text())
+    assert rec["source"] == "fitted"  # projected from the imported body
+
+
+def test_body_params_errors_are_one_line_usage_errors(tmp_path, person, anny_body):
+    from stages.core.body import BodyParams
+    from stages.human.stage import STAGE, HumanParams
+    from tehor_cli.runner import run_stage
+
+    ws, files = _workspace(tmp_path, person)
+    with pytest.raises(UsageError, match="no such file"):
+        run_stage(STAGE, ws, HumanParams(body_params=tmp_path / "missing.npz", **TINY))
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(b"not a zip")
+    with pytest.raises(UsageError, match="not a readable body.npz"):
+        run_stage(STAGE, ws, HumanParams(body_params=corrupt, **TINY))
+    p = person["params"]
+    wrong = tmp_path / "wrong.npz"
+    BodyParams(p.model, pose=p.pose[:5], shape=p.shape, global_orient=p.global_orient, transl=p.transl).save(wrong)
+    with pytest.raises(UsageError, match="pose has shape"):
+        run_stage(STAGE, ws, HumanParams(body_params=wrong, **TINY))
+    good = tmp_path / "good.npz"
+    p.save(good)
+    with pytest.raises(UsageError, match="pass one of them"):
+        run_stage(STAGE, ws, HumanParams(body_params=good, smplx_params=good, **TINY))
+    with pytest.raises(UsageError, match="--body-model is smplx"):
+        run_stage(STAGE, ws, HumanParams(body_params=good, body_model="smplx", **TINY))
+    with pytest.raises(UsageError, match="--backend fit"):
+        run_stage(STAGE, ws, HumanParams(backend="fit", body_params=good, keypoints=files["keypoints"], **TINY))
+    assert not (ws / "human").exists()  # nothing was written by the failed runs
+
+
+def test_cli_body_params_bad_file_exits_2(tmp_path, person):
+    from typer.testing import CliRunner
+
+    from tehor_cli.app import app
+
+    ws, _ = _workspace(tmp_path, person)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"\0" * 10)
+    r = CliRunner().invoke(app, ["init-human", str(ws), "--body-params", str(bad)])
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output and "body.npz" in r.output

@@ -62,6 +62,19 @@ def test_summary_and_checks(hoi):
     assert "Before optim." in md and "After optim." in md and "FAIL: non-contact" in md
 
 
+def test_gt_body_run_imports_each_scenes_body_and_says_so(hoi, tmp_path):
+    extra = {"init-human": {"starts": 1}}
+    assert hoi.scene_extra(extra, tmp_path, "fit") is extra
+    gt = hoi.scene_extra(extra, tmp_path / "scene", "gt")
+    assert gt["init-human"] == {"starts": 1, "backend": "import", "body_params": tmp_path / "scene" / "gt" / "body.npz"}
+    assert extra == {"init-human": {"starts": 1}}  # the shared overrides are not changed
+    s = hoi.summarize([_row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5))])
+    meta = {"n_scenes": 1, "size": 64, "steps": 5, "date": "d", "total_s": 6, "machine": "m"}
+    md = hoi.markdown(s, [], hoi.checks(s), {**meta, "body": "gt"})
+    assert "ground-truth body" in md and "hoi_example.png" not in md
+    assert "hoi_example.png" in hoi.markdown(s, [], hoi.checks(s), meta)
+
+
 def test_checks_without_data(hoi):
     s = hoi.summarize([])
     assert all(ok is None for _, ok, _ in hoi.checks(s))

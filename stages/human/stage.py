@@ -3,7 +3,8 @@
 Inputs: input.png, camera.json.  User files: ``--mask`` (human mask), ``--keypoints`` (COCO-17 or
 OpenPose JSON), or MediaPipe when installed; ``--smplx-params`` / ``--gaussians`` import the
 paper's models' outputs (Multi-HMR-style SMPL-X parameters, LHM-style canonical Gaussians) and
-skip the fit / the colouring.  Outputs: human/body.npz, human/gaussians.ply, human/binding.npz,
+skip the fit / the colouring; ``--body-params`` imports a body in tehor's own ``body.npz`` format
+(another workspace's fit, a dataset's ground truth: ``bench/hoi.py --body gt`` uses it).  Outputs: human/body.npz, human/gaussians.ply, human/binding.npz,
 human/keypoints.json, masks/human.png, human/preview.png.
 """
 
@@ -25,10 +26,11 @@ OUTPUTS = ("human/body.npz", "human/gaussians.ply", "human/binding.npz", "human/
 
 @dataclass
 class HumanParams:
-    backend: str = "auto"  # auto | fit | import (auto: import when --smplx-params is given)
+    backend: str = "auto"  # auto | fit | import (auto: import when --smplx-params or --body-params is given)
     mask: Path | None = field(default=None, metadata=FILE)
     keypoints: Path | None = field(default=None, metadata=FILE)
     smplx_params: Path | None = field(default=None, metadata=FILE)
+    body_params: Path | None = field(default=None, metadata=FILE)  # a tehor body.npz (any body model)
     gaussians: Path | None = field(default=None, metadata=FILE)
     smplx_dir: str | None = None  # folder with SMPLX_NEUTRAL.npz; selects the SMPL-X body model
     body_model: str = "auto"  # auto | anny | smplx
@@ -45,16 +47,41 @@ class HumanParams:
 def resolve_backend(p: HumanParams, ws: Path) -> str:
     if p.backend not in ("auto", "fit", "import"):
         raise UsageError(f"--backend {p.backend}: choose auto, fit or import")
+    if p.smplx_params is not None and p.body_params is not None:
+        raise UsageError("--smplx-params and --body-params both give the body: pass one of them")
+    imported = p.smplx_params is not None or p.body_params is not None
     if p.backend == "auto":
-        return "import" if p.smplx_params is not None else "fit"
-    if p.backend == "import" and p.smplx_params is None:
-        raise UsageError("--backend import needs --smplx-params FILE (SMPL-X parameters from Multi-HMR / Open3DHOI)")
+        return "import" if imported else "fit"
+    if p.backend == "import" and not imported:
+        raise UsageError("--backend import needs --smplx-params FILE (SMPL-X parameters from Multi-HMR / Open3DHOI) "
+                         "or --body-params FILE (a tehor body.npz)")
+    if p.backend == "fit" and imported:
+        raise UsageError("--backend fit fits the body to the keypoints: drop --smplx-params / --body-params, "
+                         "or use --backend import")
     return p.backend
+
+
+def load_body_file(path: Path):
+    """``--body-params``: a tehor ``body.npz`` (``BodyParams``); UsageError when it is missing or not one."""
+    from stages.core.body import BodyParams
+
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"--body-params {path}: no such file")
+    try:
+        return BodyParams.load(path)
+    except ValueError as e:
+        raise UsageError(f"--body-params {e}") from None
 
 
 def _model_name(p: HumanParams) -> str:
     if p.body_model not in ("auto", "anny", "smplx"):
         raise UsageError(f"--body-model {p.body_model}: choose auto, anny or smplx")
+    if p.body_params is not None:  # the file names its model
+        model = load_body_file(p.body_params).model
+        if p.body_model not in ("auto", model):
+            raise UsageError(f"--body-params {p.body_params} is a {model} body but --body-model is {p.body_model}")
+        return model
     if p.body_model == "auto":
         return "smplx" if (p.smplx_dir or p.smplx_params) else "anny"
     return p.body_model
@@ -156,7 +183,15 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
     info.update(keypoints_source=kp_source, mask_source=mask_source or "fitted body")
 
     # ---- body parameters --------------------------------------------------------------
-    if backend == "import":
+    if backend == "import" and p.body_params is not None:
+        params = load_body_file(p.body_params)
+        try:
+            body.check_params(params)
+        except ValueError as e:
+            raise UsageError(f"--body-params {p.body_params}: {e}") from None
+        projected = None
+        info["fit"] = f"imported {Path(p.body_params).name} ({params.model})"
+    elif backend == "import":
         if model != "smplx":
             raise UsageError("--smplx-params needs the SMPL-X body model: pass --smplx-dir FOLDER")
         params = body.params_from_smplx(load_smplx_params(p.smplx_params))

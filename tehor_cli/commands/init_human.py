@@ -23,6 +23,9 @@ def register(app: typer.Typer) -> None:
                                                                   "(SMPLX_NEUTRAL.npz): use SMPL-X instead of Anny"),
         smplx_params: Path = typer.Option(None, "--smplx-params", help="import SMPL-X parameters (Multi-HMR / "
                                                                         "Open3DHOI .npz/.json/.pkl): skips the fit"),
+        body_params: Path = typer.Option(None, "--body-params", help="import a body in tehor's body.npz format (another "
+                                                                      "workspace's human/ or optimize/body.npz, a "
+                                                                      "dataset's ground truth): skips the fit"),
         gaussians: Path = typer.Option(None, "--gaussians", help="import canonical Gaussians (3DGS PLY, rest pose: "
                                                                   "SMPL-X's own frame with --smplx-dir, like LHM; "
                                                                   "else tehor's body frame): skips the colouring"),
@@ -36,7 +39,8 @@ def register(app: typer.Typer) -> None:
         pose_starts: str = typer.Option("auto", "--pose-starts", help="pose families tried at every yaw start: auto "
                                         "(standing, sitting, right/left_leg_raised, arms_forward, forearms_forward; "
                                         "caption.json's text favours matching ones) or a comma list"),
-        backend: str = typer.Option("auto", "--backend", help="auto|fit|import (auto: import with --smplx-params)"),
+        backend: str = typer.Option("auto", "--backend", help="auto|fit|import (auto: import with --smplx-params "
+                                                              "or --body-params)"),
         seed: int = typer.Option(0, "--seed", help="random seed (anchor sampling)"),
         force: bool = Force, dry_run: bool = DryRun, device: str = Device,
     ) -> None:
@@ -46,7 +50,8 @@ def register(app: typer.Typer) -> None:
         ws = resolve_workspace(workspace)
         d = as_path(smplx_dir)
         params = HumanParams(backend=backend, mask=as_path(mask), keypoints=as_path(keypoints),
-                             smplx_params=as_path(smplx_params), gaussians=as_path(gaussians),
+                             smplx_params=as_path(smplx_params),
+                             body_params=as_path(body_params), gaussians=as_path(gaussians),
                              smplx_dir=None if d is None else str(d), body_model=body_model, n_gaussians=n_gaussians,
                              steps=steps, silhouette_steps=silhouette_steps, starts=starts, pose_starts=pose_starts,
                              seed=seed)
