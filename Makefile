@@ -52,8 +52,9 @@ bench-render: $(STAMP)  ## renderer speed/memory table (torch vs cpu backend)
 
 HOI_ARGS ?= --scenes 12 --size 256 --steps 80
 
-bench-hoi: $(STAMP)  ## synthetic HOI benchmark (Table 1 style) + relation-prior ablation, regenerates docs/results*, docs/relation_prior*
+bench-hoi: $(STAMP)  ## synthetic HOI benchmark (Table 1 style; fitted and ground-truth body) + relation-prior ablation, regenerates docs/results*, docs/relation_prior*
 	$(PY) bench/hoi.py $(HOI_ARGS)
+	$(PY) bench/hoi.py $(HOI_ARGS) --body gt
 	$(PY) bench/relation_prior.py $(HOI_ARGS)
 
 lint: $(STAMP)  ## ruff
