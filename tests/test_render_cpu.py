@@ -257,3 +257,25 @@ def test_cpu_matches_float64_torch_on_random_mixed_scenes(seed):
         assert torch.quantile(diff, 0.999) < 1e-5 and diff.max() < 5e-3, k
     for k in ga:
         assert rel_err(gb[k].double(), ga[k]) < 1e-4, k
+
+
+def test_cpu_backward_is_bitwise_the_same_for_any_thread_count():
+    """The per-(tile, splat) gradients are summed in list order, not with atomics: a run's gradients (and so a
+    whole optimization) do not depend on the thread count or on which thread took which tile."""
+    g = random_scene(4000, seed=7, dtype=torch.float32, log_scale=math.log(0.05), spread=1.0, opacity=0.7)
+    K = intrinsics(96, 96, dtype=torch.float32)
+    w = torch.rand(96, 96, 3, generator=torch.Generator().manual_seed(1))
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 2, 3, 2):
+            torch.set_num_threads(n)
+            ga = requires_grad(g)
+            out = render(ga, EYE, K, 96, 96, background=torch.tensor([0.1, 0.2, 0.3]), backend="cpu")
+            ((out.rgb * w).sum() + out.alpha.sum()).backward()
+            results.append(grads(ga))
+    finally:
+        torch.set_num_threads(threads)
+    for other in results[1:]:
+        for k, v in results[0].items():
+            assert torch.equal(v, other[k]), k

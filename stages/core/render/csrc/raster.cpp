@@ -12,12 +12,15 @@
 // Backward walks each tile's list back to front, recovering T before splat i as T / (1 - alpha_i)
 // from the final T (as 3DGS's CUDA backward does) and keeping S_c = sum over splats behind of
 // f_c alpha T, so  dL/dalpha_i = sum_c g_c (f_ic T_i - S_c / (1 - alpha_i)) - gT T_final / (1 - alpha_i).
-// Per-splat gradients of one (tile, splat) pair are summed locally and added with atomics.
+// Per-splat gradients of one (tile, splat) pair are summed locally into that pair's slot; the slots are
+// then added into the per-splat gradients in list order by one thread, so the sums (hence a whole
+// optimization run) do not depend on the thread count or on which thread ran which tile.
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #ifdef _OPENMP
@@ -37,11 +40,6 @@ inline void set_threads(int n) {
 #else
   (void)n;
 #endif
-}
-
-inline void atomic_add(float* p, float v) {
-#pragma omp atomic
-  *p += v;
 }
 
 struct Tile {
@@ -223,6 +221,10 @@ void tehor_backward(int W, int H, int C, const float* means2d, const float* coni
   set_threads(nthreads);
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   const int n_tiles = tiles_x * tiles_y;
+  const int64_t n_pairs = offsets[n_tiles];
+  const int P = 6 + C;  // per pair: means2d (2), conics (3), opacity (1), features (C)
+  std::unique_ptr<float[]> pair_grad(new float[(size_t)std::max<int64_t>(n_pairs, 1) * P]);
+  std::vector<uint8_t> pair_used((size_t)n_pairs, 0);
 #pragma omp parallel
   {
     std::vector<float> T(TILE * TILE), Tf(TILE * TILE), gT(TILE * TILE);
@@ -298,15 +300,25 @@ void tehor_backward(int W, int H, int C, const float* means2d, const float* coni
           }
         }
         if (!touched) continue;
-        atomic_add(g_means2d + 2 * m, gmx);
-        atomic_add(g_means2d + 2 * m + 1, gmy);
-        atomic_add(g_conics + 3 * m, gca);
-        atomic_add(g_conics + 3 * m + 1, gcb);
-        atomic_add(g_conics + 3 * m + 2, gcc);
-        atomic_add(g_opac + m, go);
-        for (int c = 0; c < C; ++c) atomic_add(g_feats + (size_t)m * C + c, gf[c]);
+        float* slot = pair_grad.get() + (size_t)k * P;
+        slot[0] = gmx, slot[1] = gmy, slot[2] = gca, slot[3] = gcb, slot[4] = gcc, slot[5] = go;
+        for (int c = 0; c < C; ++c) slot[6 + c] = gf[c];
+        pair_used[(size_t)k] = 1;
       }
     }
+  }
+  for (int64_t k = 0; k < n_pairs; ++k) {  // fixed order: deterministic sums
+    if (!pair_used[(size_t)k]) continue;
+    const int m = lists[k];
+    const float* slot = pair_grad.get() + (size_t)k * P;
+    g_means2d[2 * m] += slot[0];
+    g_means2d[2 * m + 1] += slot[1];
+    g_conics[3 * m] += slot[2];
+    g_conics[3 * m + 1] += slot[3];
+    g_conics[3 * m + 2] += slot[4];
+    g_opac[m] += slot[5];
+    float* gfm = g_feats + (size_t)m * C;
+    for (int c = 0; c < C; ++c) gfm[c] += slot[6 + c];
   }
 }
 
