@@ -103,6 +103,17 @@ def test_cache_hit_and_misses(ws, tmp_path):
     assert run_stage(STAGE_A, ws, AParams(word="bye", extra=extra), force=True).ran
 
 
+@dataclass
+class AParamsNewer(AParams):  # the same stage's params after a release added an optional parameter
+    newer: str | None = None
+
+
+def test_a_new_unset_param_keeps_existing_records_up_to_date(ws):
+    assert run_stage(STAGE_A, ws, AParams()).ran
+    assert not run_stage(STAGE_A, ws, AParamsNewer()).ran  # unset: same key, no rerun
+    assert run_stage(STAGE_A, ws, AParamsNewer(newer="set")).ran  # set: a new key
+
+
 def test_downstream_becomes_stale_and_outside_inputs_are_recorded(ws):
     run_stage(STAGE_A, ws, AParams())
     run_stage(STAGE_B, ws, BParams())
