@@ -206,10 +206,11 @@ def main() -> int:
 
 def scene_extra(extra: dict, scene_dir: Path, body: str) -> dict:
     """The stage overrides for one scene: ``--body gt`` makes init-human import ``gt/body.npz``."""
+    from tehor_cli.commands.demo import gt_body_override
+
     if body != "gt":
         return extra
-    return {**extra, "init-human": {**extra.get("init-human", {}), "backend": "import",
-                                    "body_params": scene_dir / "gt" / "body.npz"}}
+    return {**extra, "init-human": {**extra.get("init-human", {}), **gt_body_override(scene_dir)}}
 
 
 def report(rows: list[dict], args, total_s: float, extra: dict, final: bool) -> None:

@@ -63,3 +63,8 @@ def test_demo_end_to_end_small(tmp_path):
     for key in ("cd_human_cm", "cd_object_cm", "contact_f1"):
         assert run.after[key] == pytest.approx(ev[key], rel=1e-6, abs=1e-9), key
     assert run.after["collision_pct"] == pytest.approx(ev["collision_percent"], abs=1e-6)
+    # --gt-body: init-human imports the scene's true body (CD_human 0 before optimize), the rest reruns
+    gt = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, quick=True, gt_body=True)
+    assert gt.before["cd_human_cm"] == pytest.approx(0.0, abs=1e-3)
+    assert run.before["cd_human_cm"] > 0.5
+    assert gt.after is not None and gt.after["contact_f1"] is not None

@@ -4,7 +4,9 @@ Generates a seeded scene (``stages.synth``), ingests its image into ``OUT/ws``, 
 (manual, from the scene's text), init-human (the scene's noisy keypoints and human mask),
 init-object (the object mask and the object's true canonical mesh; its pose comes from the
 weight-free search), inpaint-bg, optimize, to-mesh and evaluate with the embedded backends, and
-prints the metrics of the initial state (before optimize) next to the final ones.
+prints the metrics of the initial state (before optimize) next to the final ones.  ``--gt-body``:
+init-human imports the scene's ground-truth body instead of fitting it (:func:`gt_body_override`),
+which shows what the rest of the pipeline does when the body is right.
 
 :func:`run_pipeline_on_scene` is the reusable driver (``bench/hoi.py`` uses it).
 """
@@ -55,6 +57,11 @@ def stage_overrides(name: str, scene_dir: Path, caption: dict, optimize_steps: i
     if name == "evaluate":
         return {"gt_dir": str(scene_dir / "gt"), "gt_files": _gt_files(scene_dir / "gt")}
     return {}
+
+
+def gt_body_override(scene_dir: Path) -> dict[str, Any]:
+    """init-human params that import the scene's ground-truth ``gt/body.npz`` instead of fitting the body."""
+    return {"backend": "import", "body_params": Path(scene_dir) / "gt" / "body.npz"}
 
 
 def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
@@ -150,6 +157,8 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(512, "--size", help="image size (pixels, square)"),
         steps: int = typer.Option(None, "--steps", help="optimize steps (default: the stage's, 200)"),
         quick: bool = typer.Option(False, "--quick", help="cheap settings of every stage (a smoke run, not a result)"),
+        gt_body: bool = typer.Option(False, "--gt-body", help="init-human imports the scene's ground-truth body "
+                                                               "instead of fitting it (the oracle-body run)"),
         list_scenarios: bool = typer.Option(False, "--list", help="list the scenarios and exit"),
         force: bool = typer.Option(False, "--force", help="regenerate the scene and rerun every stage"),
     ) -> None:
@@ -166,13 +175,14 @@ def register(app: typer.Typer) -> None:
             raise UsageError(f"--size {size}: must be between 64 and 2048 pixels")
         if steps is not None and steps < 1:
             raise UsageError(f"--steps {steps}: must be at least 1")
-        run = demo_scene(scenario, Path(out_dir), seed=seed, size=size, steps=steps, force=force, quick=quick)
-        print_table(run, f"tehor demo — {scenario} (seed {seed}, {size}²)")
+        run = demo_scene(scenario, Path(out_dir), seed=seed, size=size, steps=steps, force=force, quick=quick,
+                         gt_body=gt_body)
+        print_table(run, f"tehor demo — {scenario} (seed {seed}, {size}²{', ground-truth body' if gt_body else ''})")
         info(f"workspace: {run.ws}   ground truth: {run.scene_dir / 'gt'}")
 
 
 def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, steps: int | None = None,
-               force: bool = False, quick: bool = False) -> PipelineRun:
+               force: bool = False, quick: bool = False, gt_body: bool = False) -> PipelineRun:
     """Generate (or reuse) the scene in ``out_dir/scene`` and run the pipeline in ``out_dir/ws``."""
     from stages.synth.scene import generate_scene, write_scene
 
@@ -188,4 +198,6 @@ def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, 
     extra = {k: dict(v) for k, v in (QUICK if quick else DEMO_DEFAULTS).items()}
     if steps:
         extra["optimize"]["steps"] = steps
+    if gt_body:
+        extra["init-human"] = {**extra.get("init-human", {}), **gt_body_override(scene_dir)}
     return run_pipeline_on_scene(scene_dir, Path(out_dir) / "ws", optimize_steps=steps, force=force, extra=extra)
