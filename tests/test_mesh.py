@@ -115,6 +115,22 @@ def test_gaussian_gap_target_closes_only_what_the_gaussians_do_not_have():
                                  ShiftParams(target="glue"))
 
 
+def test_gaussian_gap_target_still_closes_a_penetration():
+    """A plate cutting 3 cm into the sphere, Gaussians on the meshes (they penetrate just as much): the Gaussians'
+    gap says "nothing to close", but a handle inside the other mesh is moved out anyway."""
+    from stages.core.geometry import inside_fraction
+
+    human = sphere()
+    obj = plate_with_seam(0.27)  # 3 cm inside the sphere's top
+    res = contact_consistent_shift(human.vertices, human.faces, obj.vertices, obj.faces,
+                                   np.asarray(human.sample(4000, seed=0)), np.asarray(obj.vertices),
+                                   ShiftParams(human_shift=0.0))
+    assert res.info["object_handles"] > 0
+    inside_before = inside_fraction(np.asarray(obj.vertices), human)
+    inside_after = inside_fraction(res.object_vertices, human)
+    assert inside_before > 0.005 and inside_after < 0.1 * inside_before
+
+
 # ---- the stage ------------------------------------------------------------------------------
 def _write_gaussians(path, means, rgb):
     from stages.core.gaussians import Gaussians

@@ -17,7 +17,8 @@
 How far a handle moves (``target``): ``"zero"`` (the paper's words) moves it onto the other surface;
 ``"gaussians"`` (default) closes only the part of the mesh gap the Gaussians do not have: a handle
 whose mesh gap is ``d`` and whose nearest Gaussian lies ``g`` from the other side's Gaussians moves
-``max(0, 1 - g / d)`` of the way.  Where the Gaussians touch (``g = 0``) both agree; where Gaussians
+``max(0, 1 - g / d)`` of the way; a handle *inside* the other mesh (behind its closest face and winding number > 0.5) always moves
+all the way out — a penetration is closed whatever the Gaussians say.  Where the Gaussians touch (``g = 0``) both agree; where Gaussians
 and meshes are equally far apart (4 cm between a hand and a box is not contact) "zero" would glue
 them and drag the neighbourhood along, which on the synthetic benchmark tripled the predicted
 contact area (docs/departures.md, "Contact shift").
@@ -144,13 +145,21 @@ def _handles(verts: np.ndarray, gauss_tree, contact: np.ndarray, radius: float) 
 
 
 def _targets(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, gap: float, max_distance: float):
-    """Closest surface points, pushed ``gap`` out along the face normal.  -> (targets (N,3), distances (N,));
-    distances above ``max_distance`` are only known to be above it."""
+    """Closest surface points, pushed ``gap`` out along the face normal.  -> (targets (N,3), distances (N,),
+    inside (N,) bool: inside the other mesh by winding number, as the collision metric counts it); distances
+    above ``max_distance`` are only known to be above it."""
+    from stages.core.geometry.winding import inside_mask
+
     hit = closest_on_mesh(points, (verts, faces), max_distance=max_distance)
     tri = verts[faces[hit.face]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-    return hit.point + gap * n, hit.distance
+    # behind the closest face: a cheap test, exact for closed meshes away from concave edges; confirmed by the
+    # winding number (open surfaces have no inside), which is only paid for those few points
+    inside = np.einsum("ij,ij->i", points - hit.point, n) < 0.0
+    if inside.any():
+        inside[inside] = inside_mask(points[inside], (verts, faces))
+    return hit.point + gap * n, hit.distance, inside
 
 
 def _cap(disp: np.ndarray, limit: float) -> np.ndarray:
@@ -165,6 +174,15 @@ def gaussian_gap_fraction(vertices: np.ndarray, mesh_gap: np.ndarray, own_tree, 
     Gaussian (``own_tree``: cKDTree of the side's Gaussian centres)."""
     g = own_gaps[own_tree.query(vertices)[1]]
     return np.clip(1.0 - g / np.maximum(mesh_gap, 1e-9), 0.0, 1.0)
+
+
+def _share(p: ShiftParams, vertices: np.ndarray, dist: np.ndarray, inside: np.ndarray, own_tree,
+           own_gaps: np.ndarray) -> np.ndarray:
+    """(H,) share of each handle's move to make: 1 for ``target="zero"`` and for handles inside the other mesh
+    (a penetration is closed whatever the Gaussians say), else :func:`gaussian_gap_fraction`."""
+    if p.target != "gaussians":
+        return np.ones(len(vertices))
+    return np.where(inside, 1.0, gaussian_gap_fraction(vertices, dist, own_tree, own_gaps))
 
 
 def gaussian_gaps(human_means: np.ndarray, object_means: np.ndarray):
@@ -196,23 +214,21 @@ def contact_consistent_shift(human_v: np.ndarray, human_f: np.ndarray, object_v:
 
     new_o = object_v.copy()
     if len(oh):
-        target, dist = _targets(object_v[oh], human_v, human_f, p.gap, p.max_shift)
+        target, dist, inside = _targets(object_v[oh], human_v, human_f, p.gap, p.max_shift)
         ok = dist <= p.max_shift
         info["object_handles_skipped"] = int((~ok).sum())
         oh = oh[ok]
-        share = (gaussian_gap_fraction(object_v[oh], dist[ok], tree_o, gaps_o)
-                 if p.target == "gaussians" else np.ones(len(oh)))
+        share = _share(p, object_v[oh], dist[ok], inside[ok], tree_o, gaps_o)
         disp = _cap(share[:, None] * (target[ok] - object_v[oh]), p.thresh)
         new_o = object_v + spread_displacement(object_v, object_f, oh, disp, p.object_radius)
         info["object_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0
     new_h = human_v.copy()
     if len(hh) and p.human_shift > 0:
-        target, dist = _targets(human_v[hh], new_o, object_f, p.gap, p.max_shift)
+        target, dist, inside = _targets(human_v[hh], new_o, object_f, p.gap, p.max_shift)
         ok = dist <= p.max_shift
         info["human_handles_skipped"] = int((~ok).sum())
         hh = hh[ok]
-        share = (gaussian_gap_fraction(human_v[hh], dist[ok], tree_h, gaps_h)
-                 if p.target == "gaussians" else np.ones(len(hh)))
+        share = _share(p, human_v[hh], dist[ok], inside[ok], tree_h, gaps_h)
         disp = _cap(p.human_shift * share[:, None] * (target[ok] - human_v[hh]), p.thresh)
         new_h = human_v + spread_displacement(human_v, human_f, hh, disp, p.human_radius)
         info["human_gap_before_m"] = float(dist[ok].mean()) if ok.any() else 0.0

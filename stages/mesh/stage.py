@@ -197,7 +197,7 @@ def run(ctx: StageContext, p: MeshParams) -> StageResult:
 
 STAGE = Stage(
     name="to-mesh",
-    version="4",
+    version="5",  # 5: handles inside the other mesh are moved out whatever the Gaussians' gap
     inputs=("optimize/body.npz", "optimize/object_pose.json"),
     optional_inputs=("optimize/human.ply", "optimize/object.ply", "camera.json"),
     outputs=("mesh/human_mesh.obj", "mesh/object_mesh.obj", "mesh/scene.glb", "mesh/preview.png", "mesh/mesh_info.json"),
