@@ -150,6 +150,20 @@ def test_mesh_distance_fast_matches_reference_and_pcu(seed):
     np.testing.assert_allclose(fast.distance, d_pcu, atol=1e-9)
 
 
+def test_mesh_distance_fast_matches_reference_with_mixed_face_sizes():
+    """Dense small faces beside a few large ones: the ball query uses the largest face radius, the per-face
+    radius prunes the candidates; the result must stay exact."""
+    dense = trimesh.creation.icosphere(subdivisions=4, radius=0.3)
+    big = trimesh.Trimesh([[0.5, -1.0, -1.0], [0.5, 1.0, -1.0], [0.5, 0.0, 1.0]], [[0, 1, 2]], process=False)
+    mesh = trimesh.util.concatenate([dense, big])
+    pts = np.random.default_rng(3).normal(size=(800, 3)) * 0.5
+    for cap in (None, 0.1):
+        fast = closest_on_mesh(pts, mesh, method="kdtree", max_distance=cap).distance
+        ref = closest_on_mesh(pts, mesh, method="brute").distance
+        near = ref <= (cap if cap is not None else np.inf)
+        np.testing.assert_allclose(fast[near], ref[near], atol=1e-12)
+
+
 def test_closest_on_mesh_max_distance_is_exact_below_it():
     mesh = random_blob(0, subdiv=4)
     pts = np.random.default_rng(2).normal(size=(2000, 3)) * 0.8

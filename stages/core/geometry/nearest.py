@@ -145,7 +145,8 @@ def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 1
 
     tris = v[f]  # (F, 3, 3)
     centroids = tris.mean(axis=1)
-    r_max = float(np.linalg.norm(tris - centroids[:, None], axis=2).max()) if len(f) else 0.0
+    radius = np.linalg.norm(tris - centroids[:, None], axis=2).max(axis=1) if len(f) else np.zeros(0)
+    r_max = float(radius.max()) if len(f) else 0.0
     tree = cKDTree(centroids)
     k = min(k, len(f))
     dist_k, idx_k = tree.query(points, k=k)
@@ -167,6 +168,14 @@ def _closest_kdtree(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 1
     counts = np.array([len(c) for c in cand], dtype=np.int64)
     flat = np.fromiter((j for c in cand for j in c), dtype=np.int64, count=int(counts.sum()))
     owner = np.repeat(np.arange(len(uncertain)), counts)
+    # a face can only beat best_d if |p - centroid| - its own radius < best_d (the ball used the largest radius)
+    keep = np.empty(len(flat), dtype=bool)
+    for s in range(0, len(flat), _BRUTE_PAIRS):
+        sl = slice(s, s + _BRUTE_PAIRS)
+        who = uncertain[owner[sl]]
+        keep[sl] = np.linalg.norm(points[who] - centroids[flat[sl]], axis=1) - radius[flat[sl]] <= best_d[who]
+    flat, owner = flat[keep], owner[keep]
+    counts = np.bincount(owner, minlength=len(uncertain)).astype(np.int64)
     dd = np.empty(len(flat))
     step = _BRUTE_PAIRS
     for s in range(0, len(flat), step):
