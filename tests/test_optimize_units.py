@@ -291,7 +291,7 @@ def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
     """None (auto): 0.1 when init-object placed the depth from the human contact, else the paper's 1;
     an explicit value wins; negative values are a usage error."""
     from stages.base import UsageError
-    from stages.object.pose import load_depth_source as _depth_source
+    from stages.object.pose import PoseFileError, depth_source, read_object_pose
     from stages.optimize.stage import (
         CONTACT_OBJECT_GRAD_SAME_BODY,
         OptimizeParams,
@@ -307,8 +307,12 @@ def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
     assert contact_object_grad(OptimizeParams(contact_object_grad=0.5), "human contact") == 0.5
     pose = tmp_path / "pose.json"
     pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1, "depth_source": "human contact"}')
-    assert _depth_source(pose) == "human contact"
+    assert depth_source(read_object_pose(pose)[3]) == "human contact"
     pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1}')
-    assert _depth_source(pose) is None and _depth_source(tmp_path / "missing.json") is None
+    assert depth_source(read_object_pose(pose)[3]) is None
+    pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1, "depth_source": 3}')
+    assert depth_source(read_object_pose(pose)[3]) is None  # not a string: no source
+    with pytest.raises(PoseFileError, match="not found"):  # one read: a missing file is the pose's error
+        read_object_pose(tmp_path / "missing.json")
     with pytest.raises(UsageError, match="--contact-object-grad"):
         _validate(OptimizeParams(contact_object_grad=-1.0))

@@ -36,8 +36,9 @@ def save_object_pose(path: Path, R, t, s, **extra) -> Path:
     return path
 
 
-def load_object_pose(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
-    """Read pose.json -> (R (3, 3) float64, t (3,) float64, s float).  Raises :class:`PoseFileError`."""
+def read_object_pose(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
+    """Read pose.json -> (R (3, 3) float64, t (3,) float64, s float, the whole record: ``depth_source``,
+    ``source``, ... as written).  Raises :class:`PoseFileError`."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -52,16 +53,17 @@ def load_object_pose(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
     except (KeyError, TypeError, ValueError) as e:
         raise PoseFileError(f"{path}: needs R (3x3), t (3) and s (number) ({type(e).__name__}: {e})") from None
     _check_pose(R, t, s, str(path))
-    return R, t, s
+    return R, t, s, data
 
 
-def load_depth_source(path: Path) -> str | None:
-    """pose.json's ``depth_source`` (init-object's, e.g. "human contact + floor"), or None when the file
-    has none or cannot be read (:func:`load_object_pose` reports a bad file)."""
-    try:
-        value = json.loads(Path(path).read_text()).get("depth_source")
-    except (OSError, ValueError, AttributeError):
-        return None
+def load_object_pose(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """Read pose.json -> (R (3, 3) float64, t (3,) float64, s float).  Raises :class:`PoseFileError`."""
+    return read_object_pose(path)[:3]
+
+
+def depth_source(record: dict) -> str | None:
+    """A pose record's ``depth_source`` (init-object's, e.g. "human contact + floor"), or None without one."""
+    value = record.get("depth_source")
     return value if isinstance(value, str) else None
 
 

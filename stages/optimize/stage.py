@@ -265,7 +265,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
     from stages.core.body.params import BodyParams
     from stages.core.camera import Camera
     from stages.core.ply import read_ply
-    from stages.object.pose import PoseFileError, load_depth_source, load_object_pose
+    from stages.object.pose import PoseFileError, depth_source, read_object_pose
     from stages.optimize.scene import Scene
 
     caption = ctx.read_json("caption.json")
@@ -303,7 +303,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
         raise UsageError(f"{e}; rerun `tehor init-human`") from None
     obj = read_ply(ctx.input("object/gaussians.ply"))
     try:
-        R, t, s = load_object_pose(ctx.input("object/pose.json"))
+        R, t, s, pose_record = read_object_pose(ctx.input("object/pose.json"))
     except PoseFileError as e:
         raise UsageError(f"{e}; rerun `tehor init-object`") from None
     verts = faces = None
@@ -334,7 +334,7 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
                       object_mask=f(_resize(om.astype(np.float32), W, H)), background=f(_resize(bg, W, H)),
                       K=cam_s.K, novel_background=f(_resize(bg, novel, novel)),
                       prompt=str(caption.get("holistic") or caption.get("description") or ""), contact_parts=[str(c) for c in contact])
-    return Loaded(scene, targets, caption, cam_s, bounds, load_depth_source(ctx.input("object/pose.json")))
+    return Loaded(scene, targets, caption, cam_s, bounds, depth_source(pose_record))
 
 
 # ---- extra terms ------------------------------------------------------------------------------
