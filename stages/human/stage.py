@@ -75,11 +75,12 @@ def load_body_file(path: Path):
         raise UsageError(f"--body-params {e}") from None
 
 
-def _model_name(p: HumanParams) -> str:
+def _model_name(p: HumanParams, given=None) -> str:
+    """The body model to load; ``given``: the ``--body-params`` body (it names its model)."""
     if p.body_model not in ("auto", "anny", "smplx"):
         raise UsageError(f"--body-model {p.body_model}: choose auto, anny or smplx")
-    if p.body_params is not None:  # the file names its model
-        model = load_body_file(p.body_params).model
+    if given is not None:
+        model = given.model
         if p.body_model not in ("auto", model):
             raise UsageError(f"--body-params {p.body_params} is a {model} body but --body-model is {p.body_model}")
         return model
@@ -152,7 +153,8 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
         camera = camera.scaled(W, H)
     if p.n_gaussians < 100:
         raise UsageError(f"--n-gaussians {p.n_gaussians}: use at least 100")
-    model = _model_name(p)
+    given = load_body_file(p.body_params) if p.body_params is not None else None
+    model = _model_name(p, given)
     body = load_body_model(model, smplx_dir=p.smplx_dir)
     torch.manual_seed(p.seed)
     info: dict = {"body_model": model}
@@ -184,8 +186,8 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
     info.update(keypoints_source=kp_source, mask_source=mask_source or "fitted body")
 
     # ---- body parameters --------------------------------------------------------------
-    if backend == "import" and p.body_params is not None:
-        params = load_body_file(p.body_params)
+    if backend == "import" and given is not None:
+        params = given
         try:
             body.check_params(params)
         except ValueError as e:
