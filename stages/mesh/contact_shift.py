@@ -17,11 +17,12 @@
 How far a handle moves (``target``): ``"zero"`` (the paper's words) moves it onto the other surface;
 ``"gaussians"`` (default) closes only the part of the mesh gap the Gaussians do not have: a handle
 whose mesh gap is ``d`` and whose nearest Gaussian lies ``g`` from the other side's Gaussians moves
-``max(0, 1 - g / d)`` of the way; a handle *inside* the other mesh (behind its closest face and winding number > 0.5) always moves
-all the way out — a penetration is closed whatever the Gaussians say.  Where the Gaussians touch (``g = 0``) both agree; where Gaussians
-and meshes are equally far apart (4 cm between a hand and a box is not contact) "zero" would glue
-them and drag the neighbourhood along, which on the synthetic benchmark tripled the predicted
-contact area (docs/departures.md, "Contact shift").
+``max(0, 1 - g / d)`` of the way; a handle *inside* the other mesh (behind its closest face, and
+winding number > 0.5) always moves all the way out — a penetration is closed whatever the Gaussians
+say.  Where the Gaussians touch (``g = 0``) both agree; where Gaussians and meshes are equally far
+apart (4 cm between a hand and a box is not contact) "zero" would glue them and drag the
+neighbourhood along, which on the synthetic benchmark tripled the predicted contact area
+(docs/departures.md, "Contact shift").
 
 Handles whose required move exceeds ``max_shift`` are left out (the Gaussians disagree with the
 mesh there; forcing them would distort the mesh); the others move at most ``thresh`` (the contact
