@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from stages.base import BackendUnavailable
-from stages.core.body import COCO17, GENERIC_JOINTS, BodyParams, load_body_model
+from stages.core.body import COCO17, GENERIC_JOINTS, WHOLEBODY, BodyParams, load_body_model
 from stages.core.body.skinning import (
     blend_quats,
     blend_quats_reference,
@@ -156,6 +156,35 @@ def test_joint_names_and_coco(anny_body):
         if name.startswith("left_"):
             assert k[i, 0] > 0 and k[COCO17.index("right_" + name[5:]), 0] < 0
     assert (k[COCO17.index("left_knee")] - out.joints[b.joint_index("left_knee")]).norm() < 0.08
+
+
+def test_wholebody_keypoints_lie_on_their_hand_and_foot(anny_body):
+    """65 WHOLEBODY rows: COCO-17 first, then feet and hands on the right part, the same with and without skinning."""
+    b = anny_body
+    params = b.default_params()
+    params.pose[b.joint_index("right_wrist")] = torch.tensor([0.0, 0.0, 0.8])
+    out = b.forward(params)
+    k = b.keypoints(out)
+    assert k.shape == (65, 3) and bool(b.keypoints_defined.all())
+    assert torch.equal(k[:17], b.keypoints_coco17(out))
+    assert torch.allclose(b.keypoints(b.forward(params, vertices=False)), k, atol=1e-5)
+    v = out.vertices
+    for side in ("left", "right"):
+        hand, foot = v[b.part_vertices(f"{side} hand")], v[b.part_vertices(f"{side} foot")]
+        for name in WHOLEBODY[17:]:
+            if not name.startswith(side):
+                continue
+            part = foot if name.endswith(("toe", "heel")) else hand
+            assert torch.cdist(k[WHOLEBODY.index(name)][None], part).min() < 0.03, name
+        tips = [k[WHOLEBODY.index(f"{side}_{f}4")] for f in ("thumb", "index", "middle", "ring", "pinky")]
+        wrist = k[WHOLEBODY.index(f"{side}_hand_wrist")]
+        assert all(0.08 < (t - wrist).norm() < 0.25 for t in tips)
+        heel, toe = k[WHOLEBODY.index(f"{side}_heel")], k[WHOLEBODY.index(f"{side}_big_toe")]
+        assert 0.15 < (toe - heel).norm() < 0.32  # a foot's length
+    # the wrist rotation moves the right fingertips and nothing of the left hand
+    rest = b.keypoints(b.forward(b.default_params()))
+    assert (k[44:] - rest[44:]).norm(dim=1)[4::4].min() > 0.03  # the five tips
+    assert torch.allclose(k[23:44], rest[23:44], atol=1e-5)
 
 
 def test_parts_nonempty_partition_mirrored_and_round_trip(anny_body):

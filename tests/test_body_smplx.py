@@ -39,7 +39,12 @@ def test_import_params_and_forward_match_smplx(smplx_setup):
     body.check_params(params)
     out = body.forward(params)
     assert (out.vertices - expect).abs().max() < 1e-4
-    assert out.joints.shape == (55 + 2, 3) and body.keypoints_coco17(out).shape == (17, 3)
+    assert out.joints.shape == (55 + 16, 3) and body.keypoints_coco17(out).shape == (17, 3)
+    wb = body.keypoints(out)  # WHOLEBODY: finger joints from the rig, tips / toes / heels from smplx's vertex ids
+    assert wb.shape == (65, 3) and bool(body.keypoints_defined.all())
+    from stages.core.body import WHOLEBODY
+
+    assert torch.equal(wb[WHOLEBODY.index("left_index1")], out.joints[body.joint_index("left_index1")])
     assert body.joint_index("left_wrist") == 20 and body.joint_index("spine") == 6
 
 

@@ -1,4 +1,5 @@
-"""Keypoint files: COCO-17 / OpenPose BODY_25 / COCO-18 / tehor layouts, and clear errors for bad files."""
+"""Keypoint files: COCO-17 / COCO-WholeBody / OpenPose BODY_25 (+ hands) / COCO-18 / tehor layouts, and clear
+errors for bad files.  Every loader returns the 65 WHOLEBODY rows."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from stages.base import UsageError
-from stages.human.keypoints_io import FROM_BODY25, keypoints_record, load_keypoints
+from stages.human.keypoints_io import FROM_BODY25, FROM_BODY25_FEET, keypoints_record, load_keypoints
 
 
 def _coco(n=17, v=2.0):
@@ -30,39 +31,84 @@ def test_coco_flat_flags_and_annotation_file(tmp_path):
     k[3, 2] = 0
     k[4, 2] = 1
     out = load_keypoints(_write(tmp_path, {"keypoints": k.reshape(-1).tolist()}), 200, 320)
-    assert out.shape == (17, 3) and out.dtype == np.float32
+    assert out.shape == (65, 3) and out.dtype == np.float32
+    assert (out[17:] == 0).all()  # no feet / hands in a COCO-17 file: confidence 0
+    out = out[:17]
     assert out[3, 2] == 0 and out[4, 2] == 0.5 and out[0, 2] == 1.0
     assert np.allclose(out[:, :2], k[:, :2])
     ann = {"annotations": [{"keypoints": _coco(v=0).reshape(-1).tolist()}, {"keypoints": k.reshape(-1).tolist()}]}
-    assert np.allclose(load_keypoints(_write(tmp_path, ann), 200, 320), out)  # the person with visible keypoints
+    assert np.allclose(load_keypoints(_write(tmp_path, ann), 200, 320)[:17], out)  # the person with visible keypoints
     rows = load_keypoints(_write(tmp_path, k[:, :2].tolist()), 200, 320)
-    assert np.allclose(rows[:, 2], 1.0)
+    assert np.allclose(rows[:17, 2], 1.0) and (rows[17:, 2] == 0).all()
 
 
-def test_openpose_body25_and_coco18_map_to_coco17(tmp_path):
+def _wholebody133(v=2.0):
+    k = np.zeros((133, 3))
+    k[:, 0] = np.linspace(40, 160, 133)
+    k[:, 1] = np.linspace(20, 300, 133)
+    k[:, 2] = v
+    return k
+
+
+def test_coco_wholebody_drops_the_face_and_keeps_feet_and_hands(tmp_path):
+    from stages.core.body import WHOLEBODY
+
+    k = _wholebody133()
+    out = load_keypoints(_write(tmp_path, {"keypoints": k.reshape(-1).tolist()}), 200, 320)
+    assert out.shape == (65, 3) and len(WHOLEBODY) == 65
+    assert np.allclose(out[:23, :2], k[:23, :2])  # body + feet
+    assert np.allclose(out[23:, :2], k[91:, :2])  # left hand 91-111, right hand 112-132
+    assert np.allclose(out[:, 2], 1.0)
+    assert WHOLEBODY[23] == "left_hand_wrist" and WHOLEBODY[44] == "right_hand_wrist" and WHOLEBODY[64] == "right_pinky4"
+    # the COCO-WholeBody annotation layout: body, foot_kpts, lefthand_kpts, righthand_kpts in separate lists
+    ann = {"annotations": [{"keypoints": k[:17].reshape(-1).tolist(), "foot_kpts": k[17:23].reshape(-1).tolist(),
+                            "face_kpts": k[23:91].reshape(-1).tolist(), "lefthand_kpts": k[91:112].reshape(-1).tolist(),
+                            "righthand_kpts": k[112:].reshape(-1).tolist()}]}
+    assert np.allclose(load_keypoints(_write(tmp_path, ann), 200, 320), out)
+    no_hands = {"annotations": [{"keypoints": k[:17].reshape(-1).tolist(), "foot_kpts": k[17:23].reshape(-1).tolist()}]}
+    part = load_keypoints(_write(tmp_path, no_hands), 200, 320)
+    assert np.allclose(part[:23], out[:23]) and (part[23:] == 0).all()
+
+
+def test_hands_alone_are_not_enough_to_fit(tmp_path):
+    k = _wholebody133()
+    k[:17, 2] = 0
+    with pytest.raises(UsageError, match="visible body keypoints"):
+        load_keypoints(_write(tmp_path, {"keypoints": k.reshape(-1).tolist()}), 200, 320)
+
+
+def test_openpose_body25_and_coco18_map_to_coco17_and_hands_to_wholebody(tmp_path):
     b25 = np.zeros((25, 3))
     b25[:, 0] = np.arange(25) * 5 + 10
     b25[:, 1] = 100
     b25[:, 2] = 0.9
     out = load_keypoints(_write(tmp_path, {"people": [{"pose_keypoints_2d": b25.reshape(-1).tolist()}]}), 200, 200)
-    assert np.allclose(out[:, 0], b25[FROM_BODY25, 0])
+    assert np.allclose(out[:17, 0], b25[FROM_BODY25, 0])
+    assert np.allclose(out[17:23, 0], b25[FROM_BODY25_FEET, 0])  # BODY_25's toes and heels are the WholeBody feet
+    assert (out[23:] == 0).all()
     assert out[5, 0] == b25[5, 0]  # left shoulder = BODY_25 LShoulder (5)
     assert out[6, 0] == b25[2, 0]  # right shoulder = BODY_25 RShoulder (2)
     c18 = np.ones((18, 3)) * [30, 40, 0.8]
     out18 = load_keypoints(_write(tmp_path, {"people": [{"pose_keypoints_2d": c18.reshape(-1).tolist()}]}), 200, 200)
-    assert out18.shape == (17, 3)
+    assert out18.shape == (65, 3) and (out18[17:] == 0).all()
+    hand = np.stack([np.linspace(60, 90, 21), np.full(21, 120.0), np.full(21, 0.7)], 1)
+    person = {"pose_keypoints_2d": b25.reshape(-1).tolist(), "hand_right_keypoints_2d": hand.reshape(-1).tolist()}
+    both = load_keypoints(_write(tmp_path, {"people": [person]}), 200, 200)
+    assert (both[23:44] == 0).all() and np.allclose(both[44:], hand)
 
 
 def test_own_record_round_trips_and_normalized_coordinates(tmp_path):
     k = _coco(v=0.7).astype(np.float32)
     rec = keypoints_record(k, "file", 200, 320, fitted=k[:, :2])
+    assert rec["format"] == "wholebody65" and len(rec["keypoints"]) == len(rec["names"]) == len(rec["fitted"]) == 65
     back = load_keypoints(_write(tmp_path, rec), 200, 320)
-    assert np.allclose(back, k, atol=1e-3)
+    assert np.allclose(back[:17], k, atol=1e-3) and (back[17:] == 0).all()
+    assert np.allclose(load_keypoints(_write(tmp_path, keypoints_record(back, "file", 200, 320)), 200, 320), back)
     norm = k.copy()
     norm[:, 0] /= 200
     norm[:, 1] /= 320
     scaled = load_keypoints(_write(tmp_path, {"keypoints": norm.reshape(-1).tolist()}), 200, 320)
-    assert np.allclose(scaled[:, :2], k[:, :2], atol=1e-3)
+    assert np.allclose(scaled[:17, :2], k[:, :2], atol=1e-3)
 
 
 @pytest.mark.parametrize(
@@ -90,7 +136,7 @@ def test_nan_few_visible_far_outside_and_not_json(tmp_path):
         load_keypoints(p, 200, 320)
     few = _coco()
     few[4:, 2] = 0
-    with pytest.raises(UsageError, match="only 4 visible"):
+    with pytest.raises(UsageError, match="only 4 visible body keypoints"):
         load_keypoints(_write(tmp_path, {"keypoints": few.reshape(-1).tolist()}), 200, 320)
     far = _coco() * [10, 10, 1]
     with pytest.raises(UsageError, match="outside"):

@@ -11,6 +11,7 @@ import torch
 from stages.caption.relation_parser import RELATIONS, SPEC_BY_NAME
 from stages.core.guidance.relations import (
     ANGLE_TOL_DEG,
+    LOOK_TOL_DEG,
     ObjectBox,
     RelationGeometry,
     body_frame,
@@ -121,11 +122,12 @@ def test_looking_at_head_turned_away_costs_more():
     facing = looking_at_loss(j["head"], head_forward(0), target)
     turned = looking_at_loss(j["head"], head_forward(90), target)
     away = looking_at_loss(j["head"], head_forward(180), target)
-    c = math.cos(math.radians(ANGLE_TOL_DEG))
+    c = math.cos(math.radians(LOOK_TOL_DEG))
     assert facing < 1e-9 and abs(turned - c) < 1e-6 and abs(away - (1 + c)) < 1e-6
     # the dead zone: a gaze within the tolerance is satisfied, just outside it is not
-    assert looking_at_loss(j["head"], head_forward(ANGLE_TOL_DEG - 1), target) == 0
-    assert looking_at_loss(j["head"], head_forward(ANGLE_TOL_DEG + 3), target) > 1e-3
+    assert looking_at_loss(j["head"], head_forward(LOOK_TOL_DEG - 1), target) == 0
+    assert looking_at_loss(j["head"], head_forward(LOOK_TOL_DEG + 3), target) > 1e-3
+    assert LOOK_TOL_DEG > ANGLE_TOL_DEG  # the eyes turn in the head: a gaze's cone is wider than a pointing arm's
 
 
 def test_pointing_at():

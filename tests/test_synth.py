@@ -198,7 +198,8 @@ def test_scene_gt_is_consistent(small_scene, body):
 def test_keypoints_project_onto_the_person(small_scene):
     scene, folder = small_scene
     kp = json.loads((folder / "keypoints.json").read_text())
-    assert kp["format"] == "coco17" and len(kp["keypoints"]) == 17
+    assert kp["format"] == "wholebody65" and len(kp["keypoints"]) == 65
+    assert (np.asarray(kp["keypoints"])[17:, 2] > 0).mean() > 0.7  # feet and hands, with dropout
     gt = scene.keypoints_gt
     h = scene.human_mask
     ij = np.clip(np.round(gt).astype(int), 0, h.shape[0] - 1)

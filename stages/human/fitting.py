@@ -2,7 +2,8 @@
 
 Objective (camera = OpenCV pinhole from camera.json, world = camera frame):
   robust keypoint reprojection (Geman-McClure on residuals normalized by the person's size,
-  confidence weighted) + silhouette soft-IoU of the rendered body Gaussians vs the mask (on a
+  confidence weighted; COCO-17 plus, when the file has them, the COCO-WholeBody feet and hands, which
+  set the ankles' and wrists' rotations that COCO-17 leaves to the prior) + silhouette soft-IoU of the rendered body Gaussians vs the mask (on a
   crop around the person) + pose prior (L2 on the fitted bones, stronger on spine/neck) + hinge
   priors (elbows/knees bend one way about one axis) + shape prior (towards the average body).
 Schedule: a standing start (rest pose, average shape, facing the camera or away from it from the
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from stages.core.body import COCO17, BodyModel, BodyParams, HumanGaussians
+from stages.core.body import COCO17, WHOLEBODY, BodyModel, BodyParams, HumanGaussians
 from stages.core.camera import Camera
 from stages.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -71,6 +72,11 @@ MIRRORED = (("left_collar", "right_collar", ("left_elbow", "left_wrist")),
             ("left_hip", "right_hip", ("left_knee", "left_ankle")), ("right_hip", "left_hip", ("right_knee", "right_ankle")),
             ("left_knee", "right_knee", ("left_ankle",)), ("right_knee", "left_knee", ("right_ankle",)))
 TORSO = [COCO17.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
+# The hand points the fit uses: the wrist, the thumb's base and the four knuckles (MCP), which fix the palm's
+# orientation whatever the fingers do.  The fingers are not fitted (they keep the start's straight pose), so
+# their joints and tips would pull a curled hand's wrist toward the straight-finger explanation.
+PALM = [WHOLEBODY.index(f"{s}_{n}") for s in ("left", "right")
+        for n in ("hand_wrist", "thumb1", "index1", "middle1", "ring1", "pinky1")]
 FACE = [COCO17.index(n) for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
 
 
@@ -99,12 +105,16 @@ class FitConfig:
     silhouette_size: int = 128  # longer side of the silhouette crop render, pixels
     min_confidence: float = 0.1
     face_weight: float = 0.3  # face keypoints are close together: their noise would twist the head/torso
+    # per-point weights of the COCO-WholeBody rows: a hand's PALM points together weigh about as much as
+    # 3 body keypoints, a foot's 3 as 1.5 (they are close together, like the face's)
+    foot_weight: float = 0.5
+    hand_weight: float = 0.5
 
 
 @dataclass
 class FitResult:
     params: BodyParams
-    projected: np.ndarray  # (17, 2) fitted COCO keypoints in pixels
+    projected: np.ndarray  # (65, 2) fitted WHOLEBODY keypoints in pixels (rows the model lacks: meaningless)
     losses: list[dict] = field(default_factory=list)
     reprojection_px: float = float("nan")  # confidence-weighted mean keypoint error after the fit
     family: str = "standing"  # the pose family (POSE_FAMILIES) of the winning start
@@ -138,7 +148,9 @@ def family_pose(body: BodyModel, family: str) -> torch.Tensor:
 
 
 def standing_start(body: BodyModel, camera: Camera, kp: np.ndarray, min_conf: float = 0.1) -> BodyParams:
-    """Rest pose, average shape, upright, facing the camera (or away), placed to match the keypoints' scale."""
+    """Rest pose, average shape, upright, facing the camera (or away), placed to match the keypoints' scale
+    (from the COCO-17 rows of ``kp`` (17 or 65, 3))."""
+    kp = np.asarray(kp)[: len(COCO17)]
     p = body.default_params()
     rest = body.keypoints_coco17(body.forward(p)).detach().numpy()
     vis = kp[:, 2] > min_conf
@@ -225,11 +237,19 @@ def _hinge_axes(body: BodyModel) -> list[tuple[int, torch.Tensor, float]]:
 
 def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.ndarray | None = None,
              config: FitConfig | None = None, start: BodyParams | None = None, task=None, log=None) -> FitResult:
-    """Fit ``body`` to COCO-17 ``keypoints`` (17, 3) px + confidence and an optional bool mask (H, W)."""
+    """Fit ``body`` to ``keypoints`` (17 COCO or 65 WHOLEBODY rows, 3) px + confidence and an optional bool
+    mask (H, W)."""
+    from stages.human.keypoints_io import pad_keypoints
+
     cfg = config or FitConfig()
-    kp = np.asarray(keypoints, dtype=np.float32)
+    kp = pad_keypoints(np.asarray(keypoints, dtype=np.float32))
     conf = torch.from_numpy(np.where(kp[:, 2] > cfg.min_confidence, kp[:, 2], 0.0).astype(np.float32))
     conf[FACE] *= cfg.face_weight
+    conf[len(COCO17):len(COCO17) + 6] *= cfg.foot_weight
+    hand = torch.zeros(len(WHOLEBODY))
+    hand[PALM] = cfg.hand_weight
+    conf[len(COCO17) + 6:] *= hand[len(COCO17) + 6:]
+    conf = conf * body.keypoints_defined.float()  # rows the model places no point for
     target = torch.from_numpy(kp[:, :2])
     vis = conf > 0
     span = target[vis].max(0).values - target[vis].min(0).values
@@ -284,10 +304,12 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
         return BodyParams(body.name, pose=pose, shape=shape, global_orient=st["go"], transl=st["tr"], extra=dict(p0.extra))
 
     def keypoint_loss(out, rows=None):
-        proj = project(body.keypoints_coco17(out), camera)
+        proj = project(body.keypoints(out), camera)
         r2 = ((proj - target) ** 2).sum(1) / scale**2
-        w = conf if rows is None else conf * torch.zeros(17).index_fill_(0, torch.tensor(rows), 1.0)
-        return (w * gmof(r2, cfg.robust_sigma)).sum() / w.sum().clamp_min(1e-6)
+        w = conf if rows is None else conf * torch.zeros(len(WHOLEBODY)).index_fill_(0, torch.tensor(rows), 1.0)
+        # normalized by the body rows' weight alone: feet and hands add to the COCO-17 term without diluting
+        # it, so the body's balance against the priors is the same with or without them
+        return (w * gmof(r2, cfg.robust_sigma)).sum() / w[: len(COCO17)].sum().clamp_min(1e-6)
 
     def objective(st, with_pose: bool, with_shape: bool, with_sil: bool) -> tuple[torch.Tensor, dict]:
         params = params_of(st, with_shape)
@@ -367,7 +389,7 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     with torch.no_grad():
         final = params_now().detach().clone()
         out = body.forward(final)
-        proj = project(body.keypoints_coco17(out), camera)
+        proj = project(body.keypoints(out), camera)
         err = ((proj - target).norm(dim=1) * conf).sum() / conf.sum()
     if log is not None:
         log.info("body fit: %d steps, mean keypoint error %.1f px", len(losses), float(err))

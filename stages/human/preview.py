@@ -8,20 +8,26 @@ import torch
 from stages.core.body import BodyParams, HumanGaussians
 from stages.core.camera import Camera
 
-# COCO-17 limbs for drawing
+# limbs for drawing (rows of stages.core.body.WHOLEBODY): COCO-17, ankle -> toes / heel, wrist -> each finger
 SKELETON = [(5, 7), (7, 9), (6, 8), (8, 10), (5, 6), (5, 11), (6, 12), (11, 12), (11, 13), (13, 15), (12, 14),
-            (14, 16), (0, 5), (0, 6)]
+            (14, 16), (0, 5), (0, 6), (15, 17), (15, 18), (15, 19), (16, 20), (16, 21), (16, 22)]
+for _root in (23, 44):  # left / right hand: its wrist row, then 4 rows per finger
+    SKELETON += [(_root if k == 0 else _root + 1 + 4 * f + k - 1, _root + 1 + 4 * f + k) for f in range(5) for k in range(4)]
 
 
 def draw_keypoints(img8: np.ndarray, kp: np.ndarray, color, min_conf: float = 0.1, radius: int = 3) -> None:
+    """Keypoints (17 or 65 rows; x, y[, confidence]) and their limbs; hand and foot points drawn smaller."""
     import cv2
 
+    def shown(i: int) -> bool:
+        return kp.shape[1] < 3 or kp[i, 2] > min_conf
+
     for a, b in SKELETON:
-        if kp.shape[1] < 3 or (kp[a, 2] > min_conf and kp[b, 2] > min_conf):
+        if b < len(kp) and shown(a) and shown(b):
             cv2.line(img8, tuple(int(v) for v in kp[a, :2]), tuple(int(v) for v in kp[b, :2]), color, 1, cv2.LINE_AA)
-    for p in kp:
-        if len(p) < 3 or p[2] > min_conf:
-            cv2.circle(img8, (int(p[0]), int(p[1])), radius, color, -1, cv2.LINE_AA)
+    for i, p in enumerate(kp):
+        if shown(i):
+            cv2.circle(img8, (int(p[0]), int(p[1])), radius if i < 17 else max(1, radius - 2), color, -1, cv2.LINE_AA)
 
 
 def make_preview(image: np.ndarray, hg: HumanGaussians, params: BodyParams, camera: Camera, keypoints: np.ndarray | None,

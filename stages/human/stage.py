@@ -1,7 +1,7 @@
 """``tehor init-human WS``: body model fit + skinned human Gaussians coloured from the image (paper §3.2).
 
-Inputs: input.png, camera.json.  User files: ``--mask`` (human mask), ``--keypoints`` (COCO-17 or
-OpenPose JSON), or MediaPipe when installed; ``--smplx-params`` / ``--gaussians`` import the
+Inputs: input.png, camera.json.  User files: ``--mask`` (human mask), ``--keypoints`` (COCO-17,
+COCO-WholeBody or OpenPose JSON, hands and feet used when present), or MediaPipe when installed; ``--smplx-params`` / ``--gaussians`` import the
 paper's models' outputs (Multi-HMR-style SMPL-X parameters, LHM-style canonical Gaussians) and
 skip the fit / the colouring; ``--body-params`` imports a body in tehor's own ``body.npz`` format
 (another workspace's fit, a dataset's ground truth: ``bench/hoi.py --body gt`` uses it).
@@ -139,7 +139,7 @@ def load_smplx_params(path: Path) -> dict:
 
 
 def run(ctx: StageContext, p: HumanParams) -> StageResult:
-    from stages.core.body import HumanGaussians, load_body_model
+    from stages.core.body import WHOLEBODY, HumanGaussians, load_body_model
     from stages.core.camera import Camera
     from stages.human import mediapipe_backend
     from stages.human.keypoints_io import keypoints_record, load_keypoints
@@ -181,9 +181,13 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
         if mask is None and mp_mask is not None and mp_mask.any():
             mask, mask_source = mp_mask, "mediapipe"
     if backend == "fit" and kp is None:
-        raise BackendUnavailable("init-human needs 2D keypoints: pass --keypoints FILE (COCO-17 or OpenPose BODY_25 "
+        raise BackendUnavailable("init-human needs 2D keypoints: pass --keypoints FILE (COCO-17, COCO-WholeBody or OpenPose "
                                  "JSON) or install MediaPipe", hint=mediapipe_backend.HINT)
     info.update(keypoints_source=kp_source, mask_source=mask_source or "fitted body")
+    if kp is not None:
+        seen = np.asarray(kp)[:, 2] > 0.1
+        info["keypoints_visible"] = {"body": int(seen[:17].sum()), "feet": int(seen[17:23].sum()),
+                                     "hands": int(seen[23:].sum())}
 
     # ---- body parameters --------------------------------------------------------------
     if backend == "import" and given is not None:
@@ -255,7 +259,7 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
     hg.save(ctx.output("human/gaussians.ply"), ctx.output("human/binding.npz"))
     if kp is None:
         kp_out, kp_source = np.concatenate([projected if projected is not None else _project_fitted(body, params, camera),
-                                            np.ones((17, 1), np.float32)], 1), "fitted"
+                                            np.ones((len(WHOLEBODY), 1), np.float32)], 1), "fitted"
     else:
         kp_out = kp
     ctx.write_json("human/keypoints.json", keypoints_record(kp_out, kp_source, W, H, projected))
@@ -300,12 +304,12 @@ def _project_fitted(body, params, camera) -> np.ndarray:
     from stages.human.fitting import project
 
     with torch.no_grad():
-        return project(body.keypoints_coco17(body.forward(params)), camera).numpy()
+        return project(body.keypoints(body.forward(params)), camera).numpy()
 
 
 STAGE = Stage(
     name="init-human",
-    version="4",  # 4: upper arms swing at most ~6 deg back (BACKWARD_LIMIT 0.1; 3 had 0.0)
+    version="5",  # 5: fits COCO-WholeBody feet + hands when given; keypoints.json has 65 rows (4: BACKWARD_LIMIT 0.1)
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json",),  # its text hints at the pose family (sitting, a raised leg, ...)
     outputs=OUTPUTS,

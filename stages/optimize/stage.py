@@ -607,8 +607,8 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 STAGE = Stage(
     name="optimize",
     # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad;
-    # 11: relations measured against init-human's fit
-    version="11",
+    # 11: relations measured against init-human's fit; 12: the gaze's dead zone 15 deg (LOOK_TOL_DEG)
+    version="12",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

@@ -3,7 +3,8 @@
 ``generate_scene(scenario, seed, size)`` poses an Anny body (recipe aims + a random phenotype),
 builds and textures the object, places it (``placement``), frames a camera, renders human and
 object as surface Gaussians over a procedural background with ``stages.core.render.render`` and
-derives masks (per-group alpha), COCO-17 keypoints (GT projection + pixel noise + dropout) and GT
+derives masks (per-group alpha), keypoints (COCO-17 + COCO-WholeBody feet and hands: GT projection + pixel
+noise + dropout) and GT
 contact labels.  ``write_scene(scene, folder)`` writes::
 
     input.png  camera.json  caption.json (typed caption: object, description, contact)
@@ -44,10 +45,12 @@ CONTACT_THRESH = 0.05  # m, the paper's contact definition (section 4.2)
 
 @dataclass
 class KeypointNoise:
-    """Pixel noise (std, in pixels of a 512-pixel image, scaled with the size) and dropout probability."""
+    """Pixel noise (std, in pixels of a 512-pixel image, scaled with the size) and dropout probability;
+    ``hands_and_feet`` False leaves the COCO-WholeBody foot and hand rows at confidence 0 (a COCO-17 detector)."""
 
     sigma_px: float = 3.0
     dropout: float = 0.1
+    hands_and_feet: bool = True
 
 
 @dataclass
@@ -66,8 +69,8 @@ class Scene:
     object_canonical: trimesh.Trimesh
     object_pose: dict
     body_params: object  # stages.core.body.BodyParams (world)
-    keypoints: np.ndarray  # (17, 3) x, y, confidence
-    keypoints_gt: np.ndarray  # (17, 2) noiseless projection
+    keypoints: np.ndarray  # (65, 3) x, y, confidence (rows: stages.core.body.WHOLEBODY)
+    keypoints_gt: np.ndarray  # (65, 2) noiseless projection
     contact: np.ndarray  # (V,) bool
     caption: dict
     info: dict = field(default_factory=dict)
@@ -236,12 +239,18 @@ def generate_scene(
 
     # --- keypoints (GT projection, noise, dropout)
     with torch.no_grad():
-        kp3 = body.keypoints_coco17(out).double().numpy()
+        kp3 = body.keypoints(out).double().numpy()  # (65, 3) WHOLEBODY: COCO-17, feet, hands
     kp_gt = _project(kp3, cam)
     scale = size / 512.0
-    kp = kp_gt + rng.normal(0, noise.sigma_px * scale, kp_gt.shape)
-    conf = rng.uniform(0.6, 1.0, len(kp))
-    conf[rng.random(len(kp)) < noise.dropout] = 0.0
+    n = 17  # COCO-17 rows draw first, as they did before the feet and hands existed (same scenes)
+    kp, conf = np.empty_like(kp_gt), np.empty(len(kp_gt))
+    for rows in (slice(0, n), slice(n, len(kp_gt))):
+        m = len(kp_gt[rows])
+        kp[rows] = kp_gt[rows] + rng.normal(0, noise.sigma_px * scale, (m, 2))
+        conf[rows] = rng.uniform(0.6, 1.0, m)
+        conf[rows][rng.random(m) < noise.dropout] = 0.0
+    if not noise.hands_and_feet:
+        conf[n:] = 0.0
     outside = (kp[:, 0] < 0) | (kp[:, 1] < 0) | (kp[:, 0] >= size) | (kp[:, 1] >= size)
     conf[outside] = 0.0
     keypoints = np.concatenate([kp, conf[:, None]], 1)
@@ -264,10 +273,11 @@ def generate_scene(
 
 
 def keypoints_json(scene: Scene) -> dict:
-    """COCO-17 keypoints file: ``{"format": "coco17", "names", "keypoints": [[x, y, conf] x 17], width, height}``."""
-    from stages.core.body import COCO17
+    """Keypoints file: ``{"format": "wholebody65", "names", "keypoints": [[x, y, conf] x 65], width, height}``
+    (rows: ``stages.core.body.WHOLEBODY``)."""
+    from stages.core.body import WHOLEBODY
 
-    return {"format": "coco17", "names": list(COCO17), "keypoints": scene.keypoints.round(2).tolist(),
+    return {"format": "wholebody65", "names": list(WHOLEBODY), "keypoints": scene.keypoints.round(2).tolist(),
             "width": scene.camera.width, "height": scene.camera.height, "source": "tehor synth (GT + noise)"}
 
 

@@ -112,15 +112,35 @@ class AnnyBody(BodyModel):
         dominant = self.skin_indices.gather(1, self.skin_weights.argmax(1, keepdim=True))[:, 0]
         self._dominant_bone = dominant
         self.landmark_names, ids = [], []
+        rest_v, rest_j = c["rest_vertices"], c["rest_joints"]
         for side, S in (("left", "L"), ("right", "R")):
-            b = self.bone_names.index(f"finger2-3.{S}")
-            cand = torch.nonzero(dominant == b).flatten()
-            dist = (c["rest_vertices"][cand] - c["rest_joints"][b]).norm(dim=1)
-            self.landmark_names.append(f"{side}_index_fingertip")
-            ids.append(int(cand[dist.argmax()]))
+            # tips: the vertex of the distal bone farthest from its head (fingers, big / small toe)
+            for name, bone in ((f"{side}_{f}_fingertip", f"finger{i}-3.{S}")
+                               for i, f in enumerate(("thumb", "index", "middle", "ring", "pinky"), 1)):
+                b = self.bone_names.index(bone)
+                cand = torch.nonzero(dominant == b).flatten()
+                self.landmark_names.append(name)
+                ids.append(int(cand[(rest_v[cand] - rest_j[b]).norm(dim=1).argmax()]))
+            for name, bone in ((f"{side}_big_toe", f"toe1-2.{S}"), (f"{side}_small_toe", f"toe5-3.{S}")):
+                b = self.bone_names.index(bone)
+                cand = torch.nonzero(dominant == b).flatten()
+                self.landmark_names.append(name)
+                ids.append(int(cand[(rest_v[cand] - rest_j[b]).norm(dim=1).argmax()]))
+            # heel: the foot bone's vertex furthest back and down (body frame: y down, the person faces -z)
+            cand = torch.nonzero(dominant == self.bone_names.index(f"foot.{S}")).flatten()
+            self.landmark_names.append(f"{side}_heel")
+            ids.append(int(cand[(rest_v[cand, 1] + rest_v[cand, 2]).argmax()]))
         self.landmark_vertices = torch.tensor(ids, dtype=torch.int64)
         for name in self.landmark_names:
             self.joint_aliases.setdefault(name, name)
+        self.wholebody_joints = {}
+        for side, S in (("left", "L"), ("right", "R")):
+            self.wholebody_joints.update({f"{side}_big_toe": f"{side}_big_toe", f"{side}_small_toe": f"{side}_small_toe",
+                                          f"{side}_heel": f"{side}_heel", f"{side}_hand_wrist": f"wrist.{S}"})
+            for i, f in enumerate(("thumb", "index", "middle", "ring", "pinky"), 1):
+                for k in (1, 2, 3):
+                    self.wholebody_joints[f"{side}_{f}{k}"] = f"finger{i}-{k}.{S}"
+                self.wholebody_joints[f"{side}_{f}4"] = f"{side}_{f}_fingertip"
 
     def _face_vertices(self, face_mask: torch.Tensor) -> torch.Tensor:
         mask = torch.zeros(int(self._anny.template_vertices.shape[0]), dtype=torch.bool)

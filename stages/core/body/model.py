@@ -26,6 +26,14 @@ COCO17 = (
     "left_knee", "right_knee", "left_ankle", "right_ankle",
 )
 
+# Hand keypoints in COCO-WholeBody order: wrist, then per finger from the base to the tip (thumb: CMC, MCP,
+# IP, tip; the others: MCP, PIP, DIP, tip).
+HAND21 = ("hand_wrist",) + tuple(f"{f}{i}" for f in ("thumb", "index", "middle", "ring", "pinky") for i in range(1, 5))
+FEET6 = ("left_big_toe", "left_small_toe", "left_heel", "right_big_toe", "right_small_toe", "right_heel")
+# tehor's keypoint layout: COCO-WholeBody without its 68 face points, in its order (body 0-16, feet
+# 17-22, left hand 23-43, right hand 44-64).  Files with COCO-17 only leave rows 17-64 at confidence 0.
+WHOLEBODY = COCO17 + FEET6 + tuple(f"left_{n}" for n in HAND21) + tuple(f"right_{n}" for n in HAND21)
+
 # Generic joint names every model maps (subclasses fill ``joint_aliases``).
 GENERIC_JOINTS = (
     "pelvis", "spine", "spine1", "spine2", "spine3", "neck", "head",
@@ -49,6 +57,7 @@ class BodyModel:
     skin_weights (V, K) float32, skin_indices (V, K) int64; landmark_names (E) with
     landmark_vertices (E,) int64 (surface joints appended after the bones in ``joints``);
     joint_aliases: generic name -> bone or landmark name; coco_regressor (17, V) float32;
+    wholebody_joints: WHOLEBODY name (rows 17-64) -> bone or landmark name, for the ones the model has;
     shape_dim: S; default_shape (S,); shape_bounds: (lo, hi) or None;
     rigid_weight_vertices (V,) bool — hands and face, whose weights Gaussians keep unsmoothed;
     sample_face_mask (F,) bool — faces on the visible surface (no mouth/eye cavities).
@@ -64,6 +73,7 @@ class BodyModel:
     landmark_vertices: torch.Tensor
     joint_aliases: dict[str, str]
     coco_regressor: torch.Tensor
+    wholebody_joints: dict[str, str]
     shape_dim: int
     default_shape: torch.Tensor
     shape_bounds: tuple[float, float] | None = None
@@ -171,6 +181,28 @@ class BodyModel:
     def keypoints_coco17(self, out: BodyOutput) -> torch.Tensor:
         """COCO-17 keypoints (17, 3) in world space, regressed from the posed vertices."""
         return out.coco17 if out.coco17 is not None else self.coco_regressor @ out.vertices
+
+    @cached_property
+    def _wholebody_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(rows of ``joints`` for WHOLEBODY[17:] (48,) int64, 0 where undefined; defined (65,) bool)."""
+        names = self.joint_names
+        extra = [self.wholebody_joints.get(n) for n in WHOLEBODY[len(COCO17):]]
+        rows = torch.tensor([names.index(j) if j is not None else 0 for j in extra], dtype=torch.int64)
+        defined = torch.tensor([True] * len(COCO17) + [j is not None for j in extra])
+        return rows, defined
+
+    @property
+    def keypoints_defined(self) -> torch.Tensor:
+        """(65,) bool: the WHOLEBODY keypoints this model places (COCO-17 always)."""
+        return self._wholebody_rows[1]
+
+    def keypoints(self, out: BodyOutput) -> torch.Tensor:
+        """WHOLEBODY keypoints (65, 3) in world space: COCO-17 regressed from the vertices, then feet and
+        hands from bone heads (finger joints) and surface landmarks (tips, toes, heels); rows the model
+        does not place (``keypoints_defined`` False) are zeros."""
+        rows, defined = self._wholebody_rows
+        extra = out.joints[rows] * defined[len(COCO17):, None].to(out.joints.dtype)
+        return torch.cat([self.keypoints_coco17(out), extra], 0)
 
     @cached_property
     def vertex_parts(self) -> torch.Tensor:

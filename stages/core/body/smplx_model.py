@@ -90,8 +90,20 @@ class SmplxBody(BodyModel):
 
         ids = vertex_ids["smplx"]
         V = self.v_template.shape[0]
-        self.landmark_names = ["left_index_fingertip", "right_index_fingertip"]
-        self.landmark_vertices = torch.tensor([ids["lindex"], ids["rindex"]], dtype=torch.int64)
+        # surface landmarks: fingertips, big / small toes, heels (smplx's vertex ids, as its own joint set uses)
+        tips = {f"{side}_{f}_fingertip": f"{side[0]}{f}" for side in ("left", "right")
+                for f in ("thumb", "index", "middle", "ring", "pinky")}
+        feet = {f"{side}_{k}": f"{side[0].upper()}{v}" for side in ("left", "right")
+                for k, v in (("big_toe", "BigToe"), ("small_toe", "SmallToe"), ("heel", "Heel"))}
+        self.landmark_names = list(tips) + list(feet)
+        self.landmark_vertices = torch.tensor([ids[v] for v in list(tips.values()) + list(feet.values())], dtype=torch.int64)
+        self.wholebody_joints = {k: k for k in feet}
+        for side in ("left", "right"):
+            self.wholebody_joints[f"{side}_hand_wrist"] = f"{side}_wrist"
+            for f in ("thumb", "index", "middle", "ring", "pinky"):
+                for k in (1, 2, 3):
+                    self.wholebody_joints[f"{side}_{f}{k}"] = f"{side}_{f}{k}"
+                self.wholebody_joints[f"{side}_{f}4"] = f"{side}_{f}_fingertip"
         self.joint_aliases = {"spine": "spine2", "left_collar": "left_collar", "right_collar": "right_collar"}
         reg = torch.zeros(len(COCO17), V)
         face_ids = {"nose": "nose", "left_eye": "leye", "right_eye": "reye", "left_ear": "lear", "right_ear": "rear"}

@@ -10,9 +10,9 @@ person (``forward = left x up``), origin at the pelvis.  The object is an orient
 in world) — :func:`object_box` builds it from the canonical mesh bounds and the pose (R, t, s).
 
 Every term returns a scalar tensor >= 0, 0 when the relation holds; direction terms are
-``relu(cos(tol) - cos)`` in [0, 2) with a dead zone of ``ANGLE_TOL_DEG`` (a gaze or a pointing arm
-within 10 degrees of the object satisfies the text: eyes turn in the head, fingers bend, and a
-satisfied relation must not keep pushing), distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a caption.json
+``relu(cos(tol) - cos)`` in [0, 2) with a dead zone of ``ANGLE_TOL_DEG`` (a pointing arm within 10
+degrees of the object satisfies the text: fingers bend, and a satisfied relation must not keep pushing;
+a gaze: ``LOOK_TOL_DEG``, 15, as the eyes turn in the head), distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a caption.json
 ``relations`` entry) to its term; :func:`total_relation_loss` sums ``weight * confidence * term``.
 """
 
@@ -110,6 +110,11 @@ def _reduce(values: Tensor, mode: str) -> Tensor:
 
 
 ANGLE_TOL_DEG = 10.0  # direction terms are 0 within this angle
+# the gaze's dead zone is wider: the eyes turn ~15 deg in the head without the head following, and the head's
+# forward axis is fitted from 5 face keypoints (on the benchmark 5-7 deg off the GT's in the median, 10-13 deg
+# on the look-at scene): at 10 deg that scene's ball was pushed 4-18 cm along its ray depending on which side of
+# the cone a body fit happened to land (docs/departures.md "Relation prior: the gaze's tolerance")
+LOOK_TOL_DEG = 15.0
 
 
 def _direction_loss(origin: Tensor, axis: Tensor, target: Tensor, tol_deg: float = ANGLE_TOL_DEG) -> Tensor:
@@ -119,7 +124,7 @@ def _direction_loss(origin: Tensor, axis: Tensor, target: Tensor, tol_deg: float
 
 
 # ----------------------------------------------------------------------------- per-relation terms
-def looking_at_loss(head: Tensor, head_forward: Tensor, target: Tensor, tol_deg: float = ANGLE_TOL_DEG) -> Tensor:
+def looking_at_loss(head: Tensor, head_forward: Tensor, target: Tensor, tol_deg: float = LOOK_TOL_DEG) -> Tensor:
     """Head forward axis (3,) toward the object centre: 0 within ``tol_deg``, ~1 at 90 degrees, ~2 facing away."""
     return _direction_loss(head, head_forward, target, tol_deg)
 
