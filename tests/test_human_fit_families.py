@@ -127,10 +127,12 @@ def test_upper_arms_do_not_swing_behind_the_shoulders(anny_body, monkeypatch):
                for j in ("left_elbow", "right_elbow")]
         return 100.0 * float(sum(err) / 2)
 
-    fit = fitting.fit_body(anny_body, s.camera, s.keypoints, s.human_mask, cfg)
+    kp = s.keypoints.copy()
+    kp[17:, 2] = 0.0  # a COCO-17 detector: with the hand keypoints both limits keep the arms in front
+    fit = fitting.fit_body(anny_body, s.camera, kp, s.human_mask, cfg)
     for a, b in (("left_shoulder", "left_elbow"), ("right_shoulder", "right_elbow")):
         monkeypatch.setitem(fitting.BACKWARD_LIMIT, (a, b), 0.4)
-    loose = fitting.fit_body(anny_body, s.camera, s.keypoints, s.human_mask, cfg)
+    loose = fitting.fit_body(anny_body, s.camera, kp, s.human_mask, cfg)
     z, z_loose = _upper_arm_z(anny_body, fit.params), _upper_arm_z(anny_body, loose.params)
     err, err_loose = elbow_error_cm(fit.params), elbow_error_cm(loose.params)
     print(f"upper-arm z {z} (limit 0.4: {z_loose}); elbow error {err:.1f} cm (limit 0.4: {err_loose:.1f} cm)")

@@ -91,6 +91,8 @@ def test_openpose_body25_and_coco18_map_to_coco17_and_hands_to_wholebody(tmp_pat
     c18 = np.ones((18, 3)) * [30, 40, 0.8]
     out18 = load_keypoints(_write(tmp_path, {"people": [{"pose_keypoints_2d": c18.reshape(-1).tolist()}]}), 200, 200)
     assert out18.shape == (65, 3) and (out18[17:] == 0).all()
+    rows25 = load_keypoints(_write(tmp_path, b25.tolist()), 200, 200)  # BODY_25 rows without the "people" wrapper
+    assert np.allclose(rows25, out)
     hand = np.stack([np.linspace(60, 90, 21), np.full(21, 120.0), np.full(21, 0.7)], 1)
     person = {"pose_keypoints_2d": b25.reshape(-1).tolist(), "hand_right_keypoints_2d": hand.reshape(-1).tolist()}
     both = load_keypoints(_write(tmp_path, {"people": [person]}), 200, 200)
@@ -116,6 +118,7 @@ def test_own_record_round_trips_and_normalized_coordinates(tmp_path):
     [
         ({"keypoints": [1, 2, 3] * 10}, "30 numbers"),
         ({"people": [{"pose_keypoints_2d": [1.0] * 60}]}, "60 numbers"),
+        ({"people": [{"pose_keypoints_2d": [1.0] * 75, "hand_left_keypoints_2d": [1.0] * 42}]}, "hand_left_keypoints_2d has 42"),
         ({"keypoints": (_coco() * [1, 1, 0]).reshape(-1).tolist()}, "invisible"),
         ({"people": []}, "no person"),
         ({"foo": 1}, "no 'keypoints'"),
@@ -146,3 +149,19 @@ def test_nan_few_visible_far_outside_and_not_json(tmp_path):
         load_keypoints(tmp_path / "bad.json", 200, 320)
     with pytest.raises(UsageError, match="no such file"):
         load_keypoints(tmp_path / "missing.json", 200, 320)
+
+
+def test_mediapipe_landmarks_map_to_body_feet_and_palm_rows():
+    """The conversion alone (MediaPipe itself is optional): pixels, confidences, and only the rows it has."""
+    from stages.core.body import WHOLEBODY
+    from stages.human.fitting import PALM
+    from stages.human.mediapipe_backend import MEDIAPIPE_TO_COCO17, landmarks_to_keypoints
+
+    lm = np.stack([np.linspace(0.1, 0.9, 33), np.linspace(0.2, 0.8, 33), np.full(33, 0.9)], 1)
+    k = landmarks_to_keypoints(lm, 200, 100)
+    assert k.shape == (65, 3)
+    assert np.allclose(k[:17, 0], lm[MEDIAPIPE_TO_COCO17, 0] * 200) and np.allclose(k[:17, 1], lm[MEDIAPIPE_TO_COCO17, 1] * 100)
+    assert np.allclose(k[WHOLEBODY.index("right_heel"), :2], lm[30, :2] * [200, 100])
+    assert np.allclose(k[WHOLEBODY.index("left_pinky1"), :2], lm[17, :2] * [200, 100])
+    seen = set(np.nonzero(k[:, 2] > 0)[0].tolist())
+    assert len(seen) == 17 + 10 and len(seen & set(PALM)) == 6  # wrist + index + pinky knuckles per hand

@@ -58,7 +58,8 @@ def test_stage_writes_every_output(tmp_path, person, anny_body):
     assert hg.rgb[chest].mean(0)[2] > hg.rgb[chest].mean(0)[0] + 0.15
     assert np.array_equal(read_mask(ws / "masks/human.png"), person["mask"])
     rec = json.loads((ws / "human/keypoints.json").read_text())
-    assert rec["source"] == "file" and len(rec["keypoints"]) == 17 and len(rec["fitted"]) == 17
+    assert rec["source"] == "file" and len(rec["keypoints"]) == 65 and len(rec["fitted"]) == 65
+    assert rec["format"] == "wholebody65" and all(c == 0 for _, _, c in rec["keypoints"][17:])  # a COCO-17 input
     prev = read_rgb(ws / "human/preview.png")
     assert prev.shape == (200, 300, 3)
     manifest = json.loads((ws / "manifest.json").read_text())

@@ -43,10 +43,14 @@ def _as_people(data, path: Path) -> list[tuple[np.ndarray, str]]:
             for person in data["people"] or []:
                 flat = person.get("pose_keypoints_2d") if isinstance(person, dict) else None
                 if flat is not None:
-                    hands = [np.asarray(person.get(f"hand_{s}_keypoints_2d") or np.zeros(3 * N_HAND), dtype=np.float64)
-                             for s in ("left", "right")]
-                    out.append((np.concatenate([np.asarray(flat, dtype=np.float64).reshape(-1)] + [h.reshape(-1) for h in hands]),
-                                "openpose+hands"))
+                    hands = []
+                    for side in ("left", "right"):
+                        h = np.asarray(person.get(f"hand_{side}_keypoints_2d") or np.zeros(3 * N_HAND), dtype=np.float64)
+                        if h.size != 3 * N_HAND:
+                            raise UsageError(f"{path}: OpenPose hand_{side}_keypoints_2d has {h.size} numbers; "
+                                             f"expected {3 * N_HAND} (21 x, y, score)")
+                        hands.append(h.reshape(-1))
+                    out.append((np.concatenate([np.asarray(flat, dtype=np.float64).reshape(-1)] + hands), "openpose+hands"))
             if not out:
                 raise UsageError(f"{path}: OpenPose file with no person (empty 'people' or no pose_keypoints_2d)")
             return out
@@ -96,6 +100,8 @@ def _coco_visibility(k: np.ndarray) -> np.ndarray:
 
 def _to_wholebody(a: np.ndarray, layout: str, path: Path) -> np.ndarray:
     flat = a.reshape(-1)
+    if layout != "openpose+hands" and flat.size in (75, 54):  # BODY_25 / COCO-18 rows outside a "people" file
+        flat, layout = np.concatenate([flat, np.zeros(6 * N_HAND)]), "openpose+hands"
     if layout == "openpose+hands":
         body, hands = flat[: flat.size - 6 * N_HAND], flat[flat.size - 6 * N_HAND:]
         if body.size == 75:

@@ -1,7 +1,9 @@
 """MediaPipe person segmentation and pose (optional: ``pip install mediapipe``), imported lazily.
 
-Uses the bundled legacy "solutions" Pose model (no separate model download).  Landmarks are
-mapped to COCO-17; their visibility scores become confidences.
+Uses the bundled legacy "solutions" Pose model (no separate model download).  Its 33 landmarks are
+mapped to tehor's 65 keypoint rows (``stages.core.body.WHOLEBODY``): the COCO-17 body, the heels and
+foot tips (as the big toes), and per hand the wrist, index and pinky knuckles — three of the palm points
+the fit uses; their visibility scores become confidences.
 """
 
 from __future__ import annotations
@@ -12,6 +14,11 @@ from stages.base import BackendUnavailable, StageFailed
 
 # MediaPipe Pose landmark index of each COCO-17 keypoint.
 MEDIAPIPE_TO_COCO17 = [0, 2, 5, 7, 8, 11, 12, 13, 14, 15, 16, 23, 24, 25, 26, 27, 28]
+# ... and of the WHOLEBODY foot / hand rows it has ("foot index" = the foot's tip, next to the big toe's;
+# "index" / "pinky" = those fingers' knuckles, MCP)
+MEDIAPIPE_TO_WHOLEBODY = {"left_heel": 29, "right_heel": 30, "left_big_toe": 31, "right_big_toe": 32,
+                          "left_hand_wrist": 15, "right_hand_wrist": 16, "left_index1": 19, "right_index1": 20,
+                          "left_pinky1": 17, "right_pinky1": 18}
 HINT = "pip install mediapipe  (or pass --keypoints FILE and --mask FILE)"
 
 
@@ -35,7 +42,7 @@ def _solutions():
 
 
 def detect(image: np.ndarray, want_mask: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """(COCO-17 keypoints (17, 3) px + confidence, person mask (H, W) bool or None) for a float RGB image."""
+    """(keypoints (65, 3) px + confidence, person mask (H, W) bool or None) for a float RGB image."""
     pose = _solutions()
     H, W = image.shape[:2]
     rgb8 = (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -43,9 +50,22 @@ def detect(image: np.ndarray, want_mask: bool = True) -> tuple[np.ndarray, np.nd
         res = model.process(rgb8)
     if res.pose_landmarks is None:
         raise StageFailed("MediaPipe found no person in input.png; pass --keypoints FILE (COCO-17 or OpenPose JSON)")
-    lm = res.pose_landmarks.landmark
-    kp = np.array([[lm[i].x * W, lm[i].y * H, lm[i].visibility] for i in MEDIAPIPE_TO_COCO17], dtype=np.float32)
+    lm = np.array([[p.x, p.y, p.visibility] for p in res.pose_landmarks.landmark], dtype=np.float64)
+    kp = landmarks_to_keypoints(lm, W, H)
     mask = None
     if want_mask and res.segmentation_mask is not None:
         mask = np.asarray(res.segmentation_mask) > 0.5
     return kp, mask
+
+
+def landmarks_to_keypoints(landmarks: np.ndarray, width: int, height: int) -> np.ndarray:
+    """MediaPipe Pose landmarks (33, 3): normalized x, y and visibility -> keypoints (65, 3) px + confidence
+    (rows MediaPipe has no landmark for at confidence 0)."""
+    from stages.core.body import WHOLEBODY
+
+    lm = np.asarray(landmarks, dtype=np.float64)
+    out = np.zeros((len(WHOLEBODY), 3), dtype=np.float32)
+    rows = list(range(len(MEDIAPIPE_TO_COCO17))) + [WHOLEBODY.index(n) for n in MEDIAPIPE_TO_WHOLEBODY]
+    src = MEDIAPIPE_TO_COCO17 + list(MEDIAPIPE_TO_WHOLEBODY.values())
+    out[rows] = lm[src] * [width, height, 1.0]
+    return out

@@ -17,8 +17,9 @@ def register(app: typer.Typer) -> None:
         workspace: Path = WorkspaceArg,
         mask: Path = typer.Option(None, "--mask", help="human mask image (white = person); default: MediaPipe if "
                                                         "installed, else the fitted body's silhouette"),
-        keypoints: Path = typer.Option(None, "--keypoints", help="2D keypoints JSON: COCO-17 or OpenPose BODY_25 "
-                                                                  "(default: MediaPipe pose if installed)"),
+        keypoints: Path = typer.Option(None, "--keypoints", help="2D keypoints JSON: COCO-17, COCO-WholeBody "
+                                                                  "or OpenPose (feet and hands are fitted when present; "
+                                                                  "default: MediaPipe pose if installed)"),
         smplx_dir: Path = typer.Option(None, "--smplx-dir", help="folder with your SMPL-X model files "
                                                                   "(SMPLX_NEUTRAL.npz): use SMPL-X instead of Anny"),
         smplx_params: Path = typer.Option(None, "--smplx-params", help="import SMPL-X parameters (Multi-HMR / "
