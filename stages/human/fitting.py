@@ -2,10 +2,11 @@
 
 Objective (camera = OpenCV pinhole from camera.json, world = camera frame):
   robust keypoint reprojection (Geman-McClure on residuals normalized by the person's size,
-  confidence weighted; COCO-17 plus, when the file has them, the COCO-WholeBody feet and hands, which
-  set the ankles' and wrists' rotations that COCO-17 leaves to the prior) + silhouette soft-IoU of the rendered body Gaussians vs the mask (on a
-  crop around the person) + pose prior (L2 on the fitted bones, stronger on spine/neck) + hinge
-  priors (elbows/knees bend one way about one axis) + shape prior (towards the average body).
+  confidence weighted; COCO-17 plus, when the file has them, the COCO-WholeBody feet and palms, which
+  set the ankles' and wrists' rotations that COCO-17 leaves to the prior) + silhouette soft-IoU of the
+  rendered body Gaussians vs the mask (on a crop around the person) + pose prior (L2 on the fitted
+  bones, stronger on spine/neck) + hinge priors (elbows/knees bend one way about one axis) + shape
+  prior (towards the average body).
 Schedule: a standing start (rest pose, average shape, facing the camera or away from it from the
 shoulder/hip order, depth from torso lengths), then ``global_steps`` of orientation+translation on
 torso keypoints, then ``steps`` of everything, the last ``silhouette_steps`` with the silhouette.

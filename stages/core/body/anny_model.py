@@ -115,13 +115,9 @@ class AnnyBody(BodyModel):
         rest_v, rest_j = c["rest_vertices"], c["rest_joints"]
         for side, S in (("left", "L"), ("right", "R")):
             # tips: the vertex of the distal bone farthest from its head (fingers, big / small toe)
-            for name, bone in ((f"{side}_{f}_fingertip", f"finger{i}-3.{S}")
-                               for i, f in enumerate(("thumb", "index", "middle", "ring", "pinky"), 1)):
-                b = self.bone_names.index(bone)
-                cand = torch.nonzero(dominant == b).flatten()
-                self.landmark_names.append(name)
-                ids.append(int(cand[(rest_v[cand] - rest_j[b]).norm(dim=1).argmax()]))
-            for name, bone in ((f"{side}_big_toe", f"toe1-2.{S}"), (f"{side}_small_toe", f"toe5-3.{S}")):
+            tips = [(f"{side}_{f}_fingertip", f"finger{i}-3.{S}")
+                    for i, f in enumerate(("thumb", "index", "middle", "ring", "pinky"), 1)]
+            for name, bone in tips + [(f"{side}_big_toe", f"toe1-2.{S}"), (f"{side}_small_toe", f"toe5-3.{S}")]:
                 b = self.bone_names.index(bone)
                 cand = torch.nonzero(dominant == b).flatten()
                 self.landmark_names.append(name)
