@@ -68,3 +68,32 @@ def test_demo_end_to_end_small(tmp_path):
     assert gt.before["cd_human_cm"] == pytest.approx(0.0, abs=1e-3)
     assert run.before["cd_human_cm"] > 0.5
     assert gt.after is not None and gt.after["contact_f1"] is not None
+
+
+def test_demo_regenerates_a_scene_written_by_another_generator(tmp_path, monkeypatch):
+    """The scene is reused only when scenario, seed, size and the generator's version all match."""
+    import tehor_cli.commands.demo as demo
+    from stages.synth import scene as synth
+
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_run(scene_dir, ws, **kw):
+        raise Stop
+
+    real = synth.generate_scene
+    monkeypatch.setattr(synth, "generate_scene", lambda *a, **k: calls.append(a) or real(*a, **k))
+    monkeypatch.setattr(demo, "run_pipeline_on_scene", fake_run)
+    for _ in range(2):
+        with pytest.raises(Stop):
+            demo.demo_scene("hold-right-hand", tmp_path / "d", seed=0, size=64)
+    assert len(calls) == 1  # the second call reused it
+    stamp = tmp_path / "d" / "scene" / "gt" / "scene.json"
+    info = json.loads(stamp.read_text())
+    assert info["generator_version"] == synth.GENERATOR_VERSION
+    stamp.write_text(json.dumps({**info, "generator_version": synth.GENERATOR_VERSION - 1}))
+    with pytest.raises(Stop):
+        demo.demo_scene("hold-right-hand", tmp_path / "d", seed=0, size=64)
+    assert len(calls) == 2

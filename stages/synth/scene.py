@@ -40,6 +40,9 @@ from stages.synth.surface import surface_gaussians
 from stages.synth.textures import SKIN_TONES, Texture, random_texture
 
 FOV_DEG = 50.0
+# bumped when the files a scene writes change for the same (scenario, seed, size); gt/scene.json records it
+# and `tehor demo` regenerates a scene written by another version (2: keypoints.json has the 65 WHOLEBODY rows)
+GENERATOR_VERSION = 2
 CONTACT_THRESH = 0.05  # m, the paper's contact definition (section 4.2)
 
 
@@ -262,7 +265,7 @@ def generate_scene(
         "object_kind": kind, "object_word": word, "object_size": list(spec.size), "yaw_deg": math.degrees(yaw),
         "shape": shape.tolist(), "min_distance_m": placed.min_distance, "n_contact_vertices": int(contact.sum()),
         "n_gaussians": [len(g_h), len(g_o)], "keypoint_noise": {"sigma_px": noise.sigma_px, "dropout": noise.dropout},
-        "render_backend": r.backend,
+        "render_backend": r.backend, "generator_version": GENERATOR_VERSION,
     }
     return Scene(
         scenario=sc.name, seed=seed, image=image, background=bg, camera=cam, human_mask=human_mask,

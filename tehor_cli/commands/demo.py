@@ -184,11 +184,11 @@ def register(app: typer.Typer) -> None:
 def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, steps: int | None = None,
                force: bool = False, quick: bool = False, gt_body: bool = False) -> PipelineRun:
     """Generate (or reuse) the scene in ``out_dir/scene`` and run the pipeline in ``out_dir/ws``."""
-    from stages.synth.scene import generate_scene, write_scene
+    from stages.synth.scene import GENERATOR_VERSION, generate_scene, write_scene
 
     scene_dir = Path(out_dir) / "scene"
     stamp = scene_dir / "gt" / "scene.json"
-    wanted = {"scenario": scenario, "seed": seed, "size": size}
+    wanted = {"scenario": scenario, "seed": seed, "size": size, "generator_version": GENERATOR_VERSION}
     have = json.loads(stamp.read_text()) if stamp.is_file() else {}
     if force or any(have.get(k) != v for k, v in wanted.items()):
         info(f"[bold][0/{len(DEMO_STAGES)}][/] generating scene {scenario} (seed {seed}, {size}²)")
