@@ -211,6 +211,16 @@ def test_keypoints_project_onto_the_person(small_scene):
     assert 0 < err.mean() < 6  # noisy, but about sigma = 3 px * 128/512
 
 
+def test_coco17_only_keypoints_keep_the_same_body_rows(small_scene):
+    """KeypointNoise(hands_and_feet=False): a COCO-17 detector's file — the same 17 rows, the rest at confidence 0."""
+    from stages.synth.scene import KeypointNoise, generate_scene
+
+    scene, _ = small_scene
+    body_only = generate_scene("hold-right-hand", seed=3, size=128, keypoint_noise=KeypointNoise(hands_and_feet=False))
+    np.testing.assert_array_equal(body_only.keypoints[:17], scene.keypoints[:17])
+    assert (body_only.keypoints[17:, 2] == 0).all() and (scene.keypoints[17:, 2] > 0).any()
+
+
 def test_scene_is_deterministic(small_scene):
     from stages.synth.scene import generate_scene
 

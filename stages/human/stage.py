@@ -1,9 +1,9 @@
 """``tehor init-human WS``: body model fit + skinned human Gaussians coloured from the image (paper §3.2).
 
 Inputs: input.png, camera.json.  User files: ``--mask`` (human mask), ``--keypoints`` (COCO-17,
-COCO-WholeBody or OpenPose JSON, hands and feet used when present), or MediaPipe when installed; ``--smplx-params`` / ``--gaussians`` import the
-paper's models' outputs (Multi-HMR-style SMPL-X parameters, LHM-style canonical Gaussians) and
-skip the fit / the colouring; ``--body-params`` imports a body in tehor's own ``body.npz`` format
+COCO-WholeBody or OpenPose JSON, hands and feet used when present), or MediaPipe when installed;
+``--smplx-params`` / ``--gaussians`` import the paper's models' outputs (Multi-HMR-style SMPL-X
+parameters, LHM-style canonical Gaussians) and skip the fit / the colouring; ``--body-params`` imports a body in tehor's own ``body.npz`` format
 (another workspace's fit, a dataset's ground truth: ``bench/hoi.py --body gt`` uses it).
 Outputs: human/body.npz, human/gaussians.ply, human/binding.npz, human/keypoints.json,
 masks/human.png, human/preview.png.
