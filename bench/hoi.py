@@ -206,11 +206,9 @@ def main() -> int:
 
 def scene_extra(extra: dict, scene_dir: Path, body: str) -> dict:
     """The stage overrides for one scene: ``--body gt`` makes init-human import ``gt/body.npz``."""
-    from tehor_cli.commands.demo import gt_body_override
+    from tehor_cli.commands.demo import with_gt_body
 
-    if body != "gt":
-        return extra
-    return {**extra, "init-human": {**extra.get("init-human", {}), **gt_body_override(scene_dir)}}
+    return with_gt_body(extra, scene_dir) if body == "gt" else extra
 
 
 def report(rows: list[dict], args, total_s: float, extra: dict, final: bool) -> None:

@@ -21,7 +21,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from stages.core.body import COCO17, WHOLEBODY, BodyModel, BodyParams, HumanGaussians
+from stages.core.body import (
+    BODY_ROWS,
+    COCO17,
+    FEET_ROWS,
+    HAND_ROWS,
+    WHOLEBODY,
+    BodyModel,
+    BodyParams,
+    HumanGaussians,
+)
 from stages.core.camera import Camera
 from stages.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -151,7 +160,7 @@ def family_pose(body: BodyModel, family: str) -> torch.Tensor:
 def standing_start(body: BodyModel, camera: Camera, kp: np.ndarray, min_conf: float = 0.1) -> BodyParams:
     """Rest pose, average shape, upright, facing the camera (or away), placed to match the keypoints' scale
     (from the COCO-17 rows of ``kp`` (17 or 65, 3))."""
-    kp = np.asarray(kp)[: len(COCO17)]
+    kp = np.asarray(kp)[BODY_ROWS]
     p = body.default_params()
     rest = body.keypoints_coco17(body.forward(p)).detach().numpy()
     vis = kp[:, 2] > min_conf
@@ -245,12 +254,12 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     cfg = config or FitConfig()
     kp = pad_keypoints(np.asarray(keypoints, dtype=np.float32))
     conf = torch.from_numpy(np.where(kp[:, 2] > cfg.min_confidence, kp[:, 2], 0.0).astype(np.float32))
-    conf[FACE] *= cfg.face_weight
-    conf[len(COCO17):len(COCO17) + 6] *= cfg.foot_weight
-    hand = torch.zeros(len(WHOLEBODY))
-    hand[PALM] = cfg.hand_weight
-    conf[len(COCO17) + 6:] *= hand[len(COCO17) + 6:]
-    conf = conf * body.keypoints_defined.float()  # rows the model places no point for
+    row_weight = torch.ones(len(WHOLEBODY))
+    row_weight[FACE] = cfg.face_weight
+    row_weight[FEET_ROWS] = cfg.foot_weight
+    row_weight[HAND_ROWS] = 0.0
+    row_weight[PALM] = cfg.hand_weight
+    conf = conf * row_weight * body.keypoints_defined.float()  # 0: rows the model places no point for
     target = torch.from_numpy(kp[:, :2])
     vis = conf > 0
     span = target[vis].max(0).values - target[vis].min(0).values
@@ -310,7 +319,7 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
         w = conf if rows is None else conf * torch.zeros(len(WHOLEBODY)).index_fill_(0, torch.tensor(rows), 1.0)
         # normalized by the body rows' weight alone: feet and hands add to the COCO-17 term without diluting
         # it, so the body's balance against the priors is the same with or without them
-        return (w * gmof(r2, cfg.robust_sigma)).sum() / w[: len(COCO17)].sum().clamp_min(1e-6)
+        return (w * gmof(r2, cfg.robust_sigma)).sum() / w[BODY_ROWS].sum().clamp_min(1e-6)
 
     def objective(st, with_pose: bool, with_shape: bool, with_sil: bool) -> tuple[torch.Tensor, dict]:
         params = params_of(st, with_shape)

@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from stages.base import UsageError
-from stages.core.body import WHOLEBODY
+from stages.core.body import BODY_ROWS, WHOLEBODY
 
 # BODY_25 / COCO-18 index of each COCO-17 keypoint.
 FROM_BODY25 = [0, 16, 15, 18, 17, 5, 2, 6, 3, 7, 4, 12, 9, 13, 10, 14, 11]
 FROM_COCO18 = [0, 15, 14, 17, 16, 5, 2, 6, 3, 7, 4, 11, 8, 12, 9, 13, 10]
 FROM_BODY25_FEET = [19, 20, 21, 22, 23, 24]  # LBigToe, LSmallToe, LHeel, RBigToe, RSmallToe, RHeel
-N_BODY, N_FEET, N_HAND = 17, 6, 21
+N_FEET, N_HAND = 6, 21
 N_KEYPOINTS = len(WHOLEBODY)  # 65
 FACE_SLICE = slice(23, 91)  # COCO-WholeBody rows dropped (68 face points)
 MIN_VISIBLE = 5
@@ -147,8 +147,8 @@ def load_keypoints(path: Path, width: int, height: int) -> np.ndarray:
     vis = k[:, 2] > VISIBLE
     if not vis.any():
         raise UsageError(f"--keypoints {path}: every keypoint is invisible (confidence 0); nothing to fit")
-    if vis[:N_BODY].sum() < MIN_VISIBLE:
-        raise UsageError(f"--keypoints {path}: only {int(vis[:N_BODY].sum())} visible body keypoints; the fit needs at "
+    if vis[BODY_ROWS].sum() < MIN_VISIBLE:
+        raise UsageError(f"--keypoints {path}: only {int(vis[BODY_ROWS].sum())} visible body keypoints; the fit needs at "
                          f"least {MIN_VISIBLE} of the 17 COCO ones")
     if max(width, height) > 10 and np.abs(k[vis, :2]).max() <= 1.5:
         k[:, 0] *= width

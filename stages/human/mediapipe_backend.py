@@ -49,7 +49,7 @@ def detect(image: np.ndarray, want_mask: bool = True) -> tuple[np.ndarray, np.nd
     with pose.Pose(static_image_mode=True, model_complexity=2, enable_segmentation=want_mask) as model:
         res = model.process(rgb8)
     if res.pose_landmarks is None:
-        raise StageFailed("MediaPipe found no person in input.png; pass --keypoints FILE (COCO-17 or OpenPose JSON)")
+        raise StageFailed("MediaPipe found no person in input.png; pass --keypoints FILE (COCO-17, COCO-WholeBody or OpenPose JSON)")
     lm = np.array([[p.x, p.y, p.visibility] for p in res.pose_landmarks.landmark], dtype=np.float64)
     kp = landmarks_to_keypoints(lm, W, H)
     mask = None

@@ -3,8 +3,9 @@
 Inputs: input.png, camera.json.  User files: ``--mask`` (human mask), ``--keypoints`` (COCO-17,
 COCO-WholeBody or OpenPose JSON, hands and feet used when present), or MediaPipe when installed;
 ``--smplx-params`` / ``--gaussians`` import the paper's models' outputs (Multi-HMR-style SMPL-X
-parameters, LHM-style canonical Gaussians) and skip the fit / the colouring; ``--body-params`` imports a body in tehor's own ``body.npz`` format
-(another workspace's fit, a dataset's ground truth: ``bench/hoi.py --body gt`` uses it).
+parameters, LHM-style canonical Gaussians) and skip the fit / the colouring; ``--body-params``
+imports a body in tehor's own ``body.npz`` format (another workspace's fit, a dataset's ground truth:
+``bench/hoi.py --body gt`` uses it).
 Outputs: human/body.npz, human/gaussians.ply, human/binding.npz, human/keypoints.json,
 masks/human.png, human/preview.png.
 """
@@ -139,10 +140,10 @@ def load_smplx_params(path: Path) -> dict:
 
 
 def run(ctx: StageContext, p: HumanParams) -> StageResult:
-    from stages.core.body import WHOLEBODY, HumanGaussians, load_body_model
+    from stages.core.body import BODY_ROWS, FEET_ROWS, HAND_ROWS, WHOLEBODY, HumanGaussians, load_body_model
     from stages.core.camera import Camera
     from stages.human import mediapipe_backend
-    from stages.human.keypoints_io import keypoints_record, load_keypoints
+    from stages.human.keypoints_io import VISIBLE, keypoints_record, load_keypoints
 
     t0 = time.perf_counter()
     backend = resolve_backend(p, ctx.ws)
@@ -185,9 +186,9 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
                                  "JSON) or install MediaPipe", hint=mediapipe_backend.HINT)
     info.update(keypoints_source=kp_source, mask_source=mask_source or "fitted body")
     if kp is not None:
-        seen = np.asarray(kp)[:, 2] > 0.1
-        info["keypoints_visible"] = {"body": int(seen[:17].sum()), "feet": int(seen[17:23].sum()),
-                                     "hands": int(seen[23:].sum())}
+        seen = np.asarray(kp)[:, 2] > VISIBLE
+        info["keypoints_visible"] = {"body": int(seen[BODY_ROWS].sum()), "feet": int(seen[FEET_ROWS].sum()),
+                                     "hands": int(seen[HAND_ROWS].sum())}
 
     # ---- body parameters --------------------------------------------------------------
     if backend == "import" and given is not None:

@@ -5,7 +5,7 @@ Generates a seeded scene (``stages.synth``), ingests its image into ``OUT/ws``, 
 init-object (the object mask and the object's true canonical mesh; its pose comes from the
 weight-free search), inpaint-bg, optimize, to-mesh and evaluate with the embedded backends, and
 prints the metrics of the initial state (before optimize) next to the final ones.  ``--gt-body``:
-init-human imports the scene's ground-truth body instead of fitting it (:func:`gt_body_override`),
+init-human imports the scene's ground-truth body instead of fitting it (:func:`with_gt_body`),
 which shows what the rest of the pipeline does when the body is right.
 
 :func:`run_pipeline_on_scene` is the reusable driver (``bench/hoi.py`` uses it).
@@ -59,9 +59,11 @@ def stage_overrides(name: str, scene_dir: Path, caption: dict, optimize_steps: i
     return {}
 
 
-def gt_body_override(scene_dir: Path) -> dict[str, Any]:
-    """init-human params that import the scene's ground-truth ``gt/body.npz`` instead of fitting the body."""
-    return {"backend": "import", "body_params": Path(scene_dir) / "gt" / "body.npz"}
+def with_gt_body(extra: dict[str, dict[str, Any]], scene_dir: Path) -> dict[str, dict[str, Any]]:
+    """``extra`` (stage overrides) with init-human importing the scene's ground-truth ``gt/body.npz``
+    instead of fitting the body (its other init-human overrides kept)."""
+    human = {**extra.get("init-human", {}), "backend": "import", "body_params": Path(scene_dir) / "gt" / "body.npz"}
+    return {**extra, "init-human": human}
 
 
 def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
@@ -199,5 +201,5 @@ def demo_scene(scenario: str, out_dir: Path, *, seed: int = 0, size: int = 512, 
     if steps:
         extra["optimize"]["steps"] = steps
     if gt_body:
-        extra["init-human"] = {**extra.get("init-human", {}), **gt_body_override(scene_dir)}
+        extra = with_gt_body(extra, scene_dir)
     return run_pipeline_on_scene(scene_dir, Path(out_dir) / "ws", optimize_steps=steps, force=force, extra=extra)

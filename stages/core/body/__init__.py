@@ -11,7 +11,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stages.core.body.model import COCO17, GENERIC_JOINTS, WHOLEBODY, BodyModel
+from stages.core.body.model import (
+    BODY_ROWS,
+    COCO17,
+    FEET_ROWS,
+    GENERIC_JOINTS,
+    HAND_ROWS,
+    WHOLEBODY,
+    BodyModel,
+)
 from stages.core.body.params import BodyOutput, BodyParams
 
 _MODELS: dict[tuple[str, str | None], BodyModel] = {}
@@ -48,5 +56,5 @@ def __getattr__(name: str):
     raise AttributeError(name)
 
 
-__all__ = ["load_body_model", "BodyModel", "BodyParams", "BodyOutput", "HumanGaussians", "COCO17", "WHOLEBODY", "GENERIC_JOINTS",
+__all__ = ["load_body_model", "BodyModel", "BodyParams", "BodyOutput", "HumanGaussians", "COCO17", "WHOLEBODY", "BODY_ROWS", "FEET_ROWS", "HAND_ROWS", "GENERIC_JOINTS",
            "MODEL_NAMES"]

@@ -33,6 +33,7 @@ FEET6 = ("left_big_toe", "left_small_toe", "left_heel", "right_big_toe", "right_
 # tehor's keypoint layout: COCO-WholeBody without its 68 face points, in its order (body 0-16, feet
 # 17-22, left hand 23-43, right hand 44-64).  Files with COCO-17 only leave rows 17-64 at confidence 0.
 WHOLEBODY = COCO17 + FEET6 + tuple(f"left_{n}" for n in HAND21) + tuple(f"right_{n}" for n in HAND21)
+BODY_ROWS, FEET_ROWS, HAND_ROWS = slice(0, 17), slice(17, 23), slice(23, 65)  # of WHOLEBODY
 
 # Generic joint names every model maps (subclasses fill ``joint_aliases``).
 GENERIC_JOINTS = (

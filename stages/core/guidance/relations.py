@@ -12,8 +12,9 @@ in world) — :func:`object_box` builds it from the canonical mesh bounds and th
 Every term returns a scalar tensor >= 0, 0 when the relation holds; direction terms are
 ``relu(cos(tol) - cos)`` in [0, 2) with a dead zone of ``ANGLE_TOL_DEG`` (a pointing arm within 10
 degrees of the object satisfies the text: fingers bend, and a satisfied relation must not keep pushing;
-a gaze: ``LOOK_TOL_DEG``, 15, as the eyes turn in the head), distance terms in m^2.  :func:`relation_loss` dispatches a parsed relation (a caption.json
-``relations`` entry) to its term; :func:`total_relation_loss` sums ``weight * confidence * term``.
+a gaze: ``LOOK_TOL_DEG``, 15, as the eyes turn in the head), distance terms in m^2.
+:func:`relation_loss` dispatches a parsed relation (a caption.json ``relations`` entry) to its term;
+:func:`total_relation_loss` sums ``weight * confidence * term``.
 """
 
 from __future__ import annotations
