@@ -11,7 +11,9 @@ non-contact scenes:
     docs/images/hoi_example.png  input | before | after | turntable frame (the first contact scene)
 
 The issue's checks are evaluated and printed (PASS/FAIL); the exit code is 0 either way (a
-benchmark reports, it does not gate).
+benchmark reports, it does not gate).  Under them, a diagnostic: every final object at its best
+image-preserving depth against the body as predicted (``stages.synth.metrics.best_object_depth``),
+the floor of the CD_object check for that body.
 
 ``--body gt`` (the oracle-body run): init-human imports each scene's ground-truth body
 (``--body-params gt/body.npz``) instead of fitting it; everything else is the same.  It separates
@@ -72,6 +74,8 @@ def summarize(rows: list[dict]) -> dict:
             "n": len(sel),
             "before": {k: _mean(r["before"].get(k) for r in sel) for k in METRIC_KEYS},
             "after": {k: _mean(r["after"].get(k) for r in sel) for k in METRIC_KEYS},
+            "after_best_depth": {"cd_object_cm": _mean((r.get("after_best_depth") or {}).get("cd_object_cm")
+                                                       for r in sel)},
         }
     return out
 
@@ -102,6 +106,23 @@ def _fmt(v) -> str:
     return "—" if v is None else f"{v:.3f}"
 
 
+def best_depth_paragraph(summary: dict) -> str:
+    """The diagnostic under the checks: how low CD_object gets with the body as predicted (best_object_depth)."""
+    parts = []
+    for group in ("contact", "non-contact"):
+        s = summary[group]
+        best, before = s["after_best_depth"]["cd_object_cm"], s["before"]["cd_object_cm"]
+        if best is not None and before:
+            parts.append(f"{group} {_fmt(s['after']['cd_object_cm'])} → {_fmt(best)} cm ({best / before:.3f} × before)")
+    if not parts:
+        return ""
+    return ("Diagnostic, not a paper metric — *best depth*: each final object slid along its viewing rays (scaled "
+            "about the camera, its image unchanged) to the depth with the lowest CD_object, the human as predicted "
+            "(`stages.synth.metrics.best_object_depth`, ±20 %). No placement of the object that agrees with the "
+            "image does better against this body, so it is the floor of the CD_object check for the body as "
+            "fitted: " + "; ".join(parts) + ".")
+
+
 def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     lines = [
         "# Synthetic HOI benchmark (`make bench-hoi`)" + (", ground-truth body" if meta.get("body") == "gt" else ""),
@@ -130,14 +151,18 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     for desc, ok, vals in chk:
         mark = "n/a" if ok is None else ("PASS" if ok else "FAIL")
         lines.append(f"- {mark}: {desc} ({vals})")
+    lines += ["", best_depth_paragraph(summary)]
     lines += ["", "Per scene:", "", "| scene | seed | object | " + " | ".join(
-        f"{LABELS[k]} before → after" for k in METRIC_KEYS) + " | time (s) |", "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 1)]
+        f"{LABELS[k]} before → after" for k in METRIC_KEYS) + " | CD_object, best depth (k) | time (s) |",
+        "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 2)]
     for r in rows:
         cells = []
         for k in METRIC_KEYS:
             b = (r.get("before") or {}).get(k)
             a = (r.get("after") or {}).get(k)
             cells.append(f"{_fmt(b)} → {_fmt(a)}")
+        bd = r.get("after_best_depth") or {}
+        cells.append(f"{_fmt(bd.get('cd_object_cm'))} ({bd['k']:.3f})" if bd else "—")
         err = f" ({r['error']})" if r.get("error") else ""
         lines.append(f"| {r['scenario']}{err} | {r['seed']} | {r.get('object', '')} | " + " | ".join(cells)
                      + f" | {sum(r.get('seconds', {}).values()):.0f} |")
@@ -192,6 +217,8 @@ def main() -> int:
                                         extra=scene_extra(extra, folder / "scene", args.body))
             row["seconds"] |= run.seconds
             row["before"], row["after"] = run.before, run.after
+            if run.after:
+                row["after_best_depth"] = after_best_depth(folder)
             if args.body == "fit" and not picture_done and row["group"] == "contact" and run.before and run.after:
                 write_picture(folder, scene, args.docs / "images" / "hoi_example.png")
                 picture_done = True
@@ -202,6 +229,14 @@ def main() -> int:
         rows.append(row)
         report(rows, args, time.perf_counter() - t_all, extra, final=i + 1 == args.scenes)
     return 0
+
+
+def after_best_depth(folder: Path) -> dict:
+    """``best_object_depth`` of a scene's final state (``{"cd_object_cm", "k"}``)."""
+    from stages.synth.metrics import best_object_depth, final_state
+
+    human, obj, root = final_state(folder / "ws")
+    return best_object_depth(human, obj, folder / "scene" / "gt", pred_root=root)
 
 
 def scene_extra(extra: dict, scene_dir: Path, body: str) -> dict:

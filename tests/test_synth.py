@@ -247,6 +247,25 @@ def test_gt_scores_perfectly(small_scene):
     assert worse["contact_f1"] < 0.5
 
 
+def test_best_object_depth_finds_the_depth_the_image_leaves_open(small_scene):
+    """An object scaled about the camera (its image unchanged) is brought back to k = 1/scale; one moved
+    sideways (which the image would show) is not explained by any depth; never above score's CD_object."""
+    from stages.synth.metrics import best_object_depth, score
+
+    _, folder = small_scene
+    gt_h = trimesh.load(folder / "gt" / "human_mesh.obj", process=False)
+    gt_o = trimesh.load(folder / "gt" / "object_mesh.obj", process=False)
+    deeper = trimesh.Trimesh(1.1 * gt_o.vertices, gt_o.faces, process=False)
+    best = best_object_depth(gt_h, deeper, folder / "gt")
+    assert best["k"] == pytest.approx(1 / 1.1, abs=0.003)
+    assert best["cd_object_cm"] < 0.5 < score(gt_h, deeper, folder / "gt")["cd_object_cm"]
+    aside = trimesh.Trimesh(gt_o.vertices + [0.15, 0.0, 0.0], gt_o.faces, process=False)
+    plain = score(gt_h, aside, folder / "gt")["cd_object_cm"]
+    best = best_object_depth(gt_h, aside, folder / "gt")
+    assert best["cd_object_cm"] <= plain + 1e-9
+    assert best["cd_object_cm"] > 0.5 * plain
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_every_scenario_labels_match_its_caption(name, body):

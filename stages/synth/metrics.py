@@ -10,6 +10,11 @@ joint (pelvis) coincides with the GT's.
   - contact: F1 of the predicted contact map (human vertices within 5 cm of the predicted object)
     vs the GT one (``gt/human_contact.npy``); None for GT without contact.
   - collision: % of predicted human vertices inside the predicted object (winding number).
+
+:func:`best_object_depth` is a diagnostic, not a metric of the paper: the lowest CD_object over the
+object's image-preserving depths (the object scaled about the camera centre), the human as predicted.
+It bounds what any placement of the object consistent with the image can reach against that body, so
+it separates the body's share of the object error from the object placement's.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import numpy as np
 import trimesh
 
 CONTACT_THRESH = 0.05
+DEPTH_SPAN = 0.2  # best_object_depth searches k in [e^-span, e^span] (±20 % along the rays)
 
 
 def _mesh(path: Path) -> trimesh.Trimesh:
@@ -35,20 +41,11 @@ def score(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,
 
     ``pred_root`` (3,) the predicted root joint (default: mean of the human vertices, and likewise for the GT).
     """
-    from stages.core.body import BodyParams, load_body_model
     from stages.core.geometry import chamfer_cm, contact_f1, contact_vertices, inside_fraction
 
     gt_dir = Path(gt_dir)
     gt_h, gt_o = _mesh(gt_dir / "human_mesh.obj"), _mesh(gt_dir / "object_mesh.obj")
-    body = body or load_body_model("anny")
-    import torch
-
-    with torch.no_grad():
-        gt_params = BodyParams.load(gt_dir / "body.npz")
-        gt_root = body.forward(gt_params).joints[body.joint_index("pelvis")].double().numpy()
-    if pred_root is None:
-        pred_root = np.asarray(human.vertices).mean(0) - np.asarray(gt_h.vertices).mean(0) + gt_root
-    shift = gt_root - np.asarray(pred_root, dtype=np.float64)
+    shift = _root_shift(human, gt_h, gt_dir, body, pred_root)
     h = trimesh.Trimesh(np.asarray(human.vertices) + shift, human.faces, process=False)
     o = trimesh.Trimesh(np.asarray(obj.vertices) + shift, obj.faces, process=False)
     gt_contact = np.load(gt_dir / "human_contact.npy")
@@ -64,6 +61,50 @@ def score(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,
     else:
         out["contact_f1"] = None
     return out
+
+
+def _root_shift(human: trimesh.Trimesh, gt_human: trimesh.Trimesh, gt_dir: Path, body=None,
+                pred_root: np.ndarray | None = None) -> np.ndarray:
+    """(3,) translation putting the predicted root on the GT's (see :func:`score`)."""
+    import torch
+
+    from stages.core.body import BodyParams, load_body_model
+
+    body = body or load_body_model("anny")
+    with torch.no_grad():
+        gt_root = body.forward(BodyParams.load(gt_dir / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
+    if pred_root is None:
+        pred_root = np.asarray(human.vertices).mean(0) - np.asarray(gt_human.vertices).mean(0) + gt_root
+    return gt_root - np.asarray(pred_root, dtype=np.float64)
+
+
+def best_object_depth(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,
+                      pred_root: np.ndarray | None = None, span: float = DEPTH_SPAN) -> dict:
+    """``{"cd_object_cm", "k"}``: the lowest root-aligned CD_object over the object scaled about the camera
+    centre by k in [e^-span, e^span] (its image unchanged), human and root as predicted.
+
+    Camera-frame meshes (the camera at the origin).  A grid of 2 % steps, then 0.25 % steps around the best;
+    k = 1 is on the grid, so the result is never above :func:`score`'s CD_object.
+    """
+    from stages.core.geometry import chamfer_cm
+    from stages.core.geometry.sampling import sample_surface
+
+    gt_dir = Path(gt_dir)
+    shift = _root_shift(human, _mesh(gt_dir / "human_mesh.obj"), gt_dir, body, pred_root)
+    # area-uniform samples scale with the mesh (same seed, same triangles and barycentres): sampling once
+    # and scaling the points gives chamfer_cm of the scaled mesh
+    pred = sample_surface(obj, n=10000, seed=0)[0]
+    gt = sample_surface(_mesh(gt_dir / "object_mesh.obj"), n=10000, seed=0)[0]
+
+    def cd(log_k: float) -> float:
+        return chamfer_cm(np.exp(log_k) * pred + shift, gt)
+
+    n = max(1, int(round(span / 0.02)))
+    tried = {float(x): cd(float(x)) for x in 0.02 * np.arange(-n, n + 1)}  # log k = 0 exactly among them
+    best = min(tried, key=tried.get)
+    tried |= {float(x): cd(float(x)) for x in best + 0.0025 * np.arange(-7, 8) if float(x) not in tried}
+    best = min(tried, key=tried.get)
+    return {"cd_object_cm": tried[best], "k": float(np.exp(best))}
 
 
 def object_mesh_from_pose(canonical: trimesh.Trimesh, pose_path: Path) -> trimesh.Trimesh:
@@ -97,19 +138,30 @@ def _canonical_object(ws: Path, fallback: Path | None) -> trimesh.Trimesh:
     raise FileNotFoundError(f"{ws}: no object/mesh.* to place (run init-object with --mesh or a primitive)")
 
 
-def score_initial_state(ws: Path, gt_dir: Path, template: Path | None = None) -> dict:
-    """Metrics of the state the init stages produced: human/body.npz + object/pose.json."""
+def initial_state(ws: Path, template: Path | None = None) -> tuple[trimesh.Trimesh, trimesh.Trimesh, np.ndarray]:
+    """(human, object, root (3,)) of the state the init stages produced: human/body.npz + object/pose.json."""
     ws = Path(ws)
     human, root = body_mesh(ws / "human" / "body.npz")
-    obj = object_mesh_from_pose(_canonical_object(ws, template), ws / "object" / "pose.json")
+    return human, object_mesh_from_pose(_canonical_object(ws, template), ws / "object" / "pose.json"), root
+
+
+def final_state(ws: Path) -> tuple[trimesh.Trimesh, trimesh.Trimesh, np.ndarray]:
+    """(human, object, root (3,)): to-mesh's meshes, the root from optimize/body.npz."""
+    ws = Path(ws)
+    _, root = body_mesh(ws / "optimize" / "body.npz")
+    return _mesh(ws / "mesh" / "human_mesh.obj"), _mesh(ws / "mesh" / "object_mesh.obj"), root
+
+
+def score_initial_state(ws: Path, gt_dir: Path, template: Path | None = None) -> dict:
+    """Metrics of :func:`initial_state`."""
+    human, obj, root = initial_state(ws, template)
     return score(human, obj, gt_dir, pred_root=root)
 
 
 def score_final_state(ws: Path, gt_dir: Path) -> dict:
-    """Metrics of to-mesh's meshes (root from optimize/body.npz)."""
-    ws = Path(ws)
-    _, root = body_mesh(ws / "optimize" / "body.npz")
-    return score(_mesh(ws / "mesh" / "human_mesh.obj"), _mesh(ws / "mesh" / "object_mesh.obj"), gt_dir, pred_root=root)
+    """Metrics of :func:`final_state`."""
+    human, obj, root = final_state(ws)
+    return score(human, obj, gt_dir, pred_root=root)
 
 
 def write_metrics(path: Path, data: dict) -> None:

@@ -228,7 +228,7 @@ def nearest_index(points: np.ndarray, targets: np.ndarray, method: str = "kdtree
     if method == "kdtree":
         from scipy.spatial import cKDTree
 
-        return cKDTree(targets).query(points, k=1)[1].astype(np.int64)
+        return cKDTree(targets).query(points, k=1, workers=-1)[1].astype(np.int64)
     if method == "brute":
         t = torch.from_numpy(targets).to(device)
         out = np.empty(len(points), dtype=np.int64)
