@@ -81,7 +81,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def checks(summary: dict) -> list[tuple[str, bool | None, str]]:
-    """The issue's acceptance checks on the summary: (description, passed (None: no data), values)."""
+    """The issue's acceptance checks on the summary: (description, passed (None: no data), "value vs threshold")."""
     c, n = summary["contact"], summary["non-contact"]
     res = []
 
@@ -89,13 +89,15 @@ def checks(summary: dict) -> list[tuple[str, bool | None, str]]:
         if a is None or b is None:
             res.append((desc, None, "no data"))
         else:
-            res.append((desc, bool(ok(a, b)), f"{a:.3f} vs {b:.3f}"))
+            res.append((desc, bool(ok(a, b)), f"{a:.4f} vs {b:.4f}"))
 
-    add("contact: CD_object after <= 0.6 x before", c["after"]["cd_object_cm"], c["before"]["cd_object_cm"],
-        lambda a, b: a <= 0.6 * b)
+    before_cd = c["before"]["cd_object_cm"]
+    add("contact: CD_object after <= 0.6 x before", c["after"]["cd_object_cm"],
+        None if before_cd is None else 0.6 * before_cd, lambda a, b: a <= b)
     add("contact: Contact F1 after >= 0.5", c["after"]["contact_f1"], 0.5, lambda a, b: a >= b)
-    add("contact: Contact F1 after >= before + 0.15", c["after"]["contact_f1"], c["before"]["contact_f1"],
-        lambda a, b: a >= b + 0.15)
+    before_f1 = c["before"]["contact_f1"]
+    add("contact: Contact F1 after >= before + 0.15", c["after"]["contact_f1"],
+        None if before_f1 is None else before_f1 + 0.15, lambda a, b: a >= b)
     add("contact: collision after <= 1 %", c["after"]["collision_pct"], 1.0, lambda a, b: a <= b)
     add("non-contact: CD_object after <= before", n["after"]["cd_object_cm"], n["before"]["cd_object_cm"],
         lambda a, b: a <= b)
@@ -119,8 +121,8 @@ def best_depth_paragraph(summary: dict) -> str:
     return ("Diagnostic, not a paper metric — *best depth*: each final object slid along its viewing rays (scaled "
             "about the camera, its image unchanged) to the depth with the lowest CD_object, the human as predicted "
             "(`stages.synth.metrics.best_object_depth`, ±20 %). No placement of the object that agrees with the "
-            "image does better against this body, so it is the floor of the CD_object check for the body as "
-            "fitted: " + "; ".join(parts) + ".")
+            "image does better against this body, so it is the floor of the CD_object check for it: "
+            + "; ".join(parts) + ".")
 
 
 def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:

@@ -247,6 +247,21 @@ def test_gt_scores_perfectly(small_scene):
     assert worse["contact_f1"] < 0.5
 
 
+def test_scaled_samples_are_the_scaled_mesh_samples(small_scene):
+    """best_object_depth's fast path (sample once, scale the points) against resampling each scaled mesh."""
+    from stages.core.geometry import chamfer_cm
+    from stages.core.geometry.sampling import sample_surface
+
+    _, folder = small_scene
+    gt_o = trimesh.load(folder / "gt" / "object_mesh.obj", process=False)
+    gt_h = trimesh.load(folder / "gt" / "human_mesh.obj", process=False)
+    pts = sample_surface(gt_o, n=10000, seed=0)[0]
+    for k in (0.83, 1.0, 1.17):
+        scaled = trimesh.Trimesh(k * gt_o.vertices, gt_o.faces, process=False)
+        np.testing.assert_allclose(sample_surface(scaled, n=10000, seed=0)[0], k * pts, atol=1e-9)
+        assert chamfer_cm(k * pts, gt_h) == pytest.approx(chamfer_cm(scaled, gt_h), abs=1e-9)
+
+
 def test_best_object_depth_finds_the_depth_the_image_leaves_open(small_scene):
     """An object scaled about the camera (its image unchanged) is brought back to k = 1/scale; one moved
     sideways (which the image would show) is not explained by any depth; never above score's CD_object."""

@@ -140,3 +140,19 @@ def test_relation_bench_scales_the_object_depth_about_the_camera(relation_bench,
     np.testing.assert_allclose(R2, R)
     np.testing.assert_allclose(t2, [0.13, -0.26, 2.6])
     assert s2 == pytest.approx(0.39)
+
+
+def test_best_depth_diagnostic_and_the_f1_threshold_shown(hoi):
+    rows = [_row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5)), _row("contact", (6, 60, 0.3, 1.0), (5, 10, 0.8, 0.0))]
+    rows[0]["after_best_depth"] = {"cd_object_cm": 12.0, "k": 0.95}
+    rows[1]["after_best_depth"] = {"cd_object_cm": 8.0, "k": 1.02}
+    s = hoi.summarize(rows)
+    assert s["contact"]["after_best_depth"]["cd_object_cm"] == pytest.approx(10.0)
+    assert s["non-contact"]["after_best_depth"]["cd_object_cm"] is None
+    vals = {d: v for d, _, v in hoi.checks(s)}
+    assert vals["contact: Contact F1 after >= before + 0.15"] == "0.7000 vs 0.4000"  # the threshold, not "before"
+    md = hoi.markdown(s, rows, hoi.checks(s), {"n_scenes": 2, "size": 64, "steps": 5, "date": "d", "total_s": 6,
+                                               "machine": "m"})
+    assert "contact 15.000 → 10.000 cm (0.200 × before)" in md
+    assert "| 12.000 (0.950) |" in md and "| 8.000 (1.020) |" in md
+    assert "best depth" not in hoi.best_depth_paragraph(hoi.summarize([_row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5))]))
