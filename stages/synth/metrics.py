@@ -45,7 +45,7 @@ def score(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,
 
     gt_dir = Path(gt_dir)
     gt_h, gt_o = _mesh(gt_dir / "human_mesh.obj"), _mesh(gt_dir / "object_mesh.obj")
-    shift = _root_shift(human, gt_h, gt_dir, body, pred_root)
+    shift = _root_shift(gt_dir, body, pred_root, human, gt_h)
     h = trimesh.Trimesh(np.asarray(human.vertices) + shift, human.faces, process=False)
     o = trimesh.Trimesh(np.asarray(obj.vertices) + shift, obj.faces, process=False)
     gt_contact = np.load(gt_dir / "human_contact.npy")
@@ -63,9 +63,10 @@ def score(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,
     return out
 
 
-def _root_shift(human: trimesh.Trimesh, gt_human: trimesh.Trimesh, gt_dir: Path, body=None,
-                pred_root: np.ndarray | None = None) -> np.ndarray:
-    """(3,) translation putting the predicted root on the GT's (see :func:`score`)."""
+def _root_shift(gt_dir: Path, body, pred_root: np.ndarray | None, human: trimesh.Trimesh,
+                gt_human: trimesh.Trimesh | None = None) -> np.ndarray:
+    """(3,) translation putting the predicted root on the GT's (see :func:`score`); the meshes' centroids
+    stand in for a missing ``pred_root`` (``gt_human`` is read from ``gt_dir`` only then, when not given)."""
     import torch
 
     from stages.core.body import BodyParams, load_body_model
@@ -74,6 +75,7 @@ def _root_shift(human: trimesh.Trimesh, gt_human: trimesh.Trimesh, gt_dir: Path,
     with torch.no_grad():
         gt_root = body.forward(BodyParams.load(gt_dir / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
     if pred_root is None:
+        gt_human = gt_human if gt_human is not None else _mesh(gt_dir / "human_mesh.obj")
         pred_root = np.asarray(human.vertices).mean(0) - np.asarray(gt_human.vertices).mean(0) + gt_root
     return gt_root - np.asarray(pred_root, dtype=np.float64)
 
@@ -90,7 +92,7 @@ def best_object_depth(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path
     from stages.core.geometry.sampling import sample_surface
 
     gt_dir = Path(gt_dir)
-    shift = _root_shift(human, _mesh(gt_dir / "human_mesh.obj"), gt_dir, body, pred_root)
+    shift = _root_shift(gt_dir, body, pred_root, human)
     # area-uniform samples scale with the mesh (same seed, same triangles and barycentres): sampling once
     # and scaling the points gives chamfer_cm of the scaled mesh
     pred = sample_surface(obj, n=10000, seed=0)[0]

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import trimesh
 
+from stages.core.body.model import BODY_ROWS
 from stages.core.body.vocabulary import PARTS
 from stages.core.camera import Camera
 from stages.core.gaussians import Gaussians
@@ -245,9 +246,10 @@ def generate_scene(
         kp3 = body.keypoints(out).double().numpy()  # (65, 3) WHOLEBODY: COCO-17, feet, hands
     kp_gt = _project(kp3, cam)
     scale = size / 512.0
-    n = 17  # COCO-17 rows draw first, as they did before the feet and hands existed (same scenes)
+    # the COCO-17 rows draw first, as they did before the feet and hands existed (same scenes)
+    n = BODY_ROWS.stop
     kp, conf = np.empty_like(kp_gt), np.empty(len(kp_gt))
-    for rows in (slice(0, n), slice(n, len(kp_gt))):
+    for rows in (BODY_ROWS, slice(n, len(kp_gt))):
         m = len(kp_gt[rows])
         kp[rows] = kp_gt[rows] + rng.normal(0, noise.sigma_px * scale, (m, 2))
         conf[rows] = rng.uniform(0.6, 1.0, m)
