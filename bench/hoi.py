@@ -15,6 +15,13 @@ benchmark reports, it does not gate).  Under them, a diagnostic: every final obj
 image-preserving depth against the body as predicted (``stages.synth.metrics.best_object_depth``),
 the floor of the CD_object check for that body.
 
+``--optimize-seeds N`` (default 3): optimize (and to-mesh) run N times per scene, with ``--seed 0 .. N-1``
+(seed 0 in the scene's workspace ``ws``, the others in copies ``ws-seed<k>`` that share its init), and each
+scene's *after* is the mean over the seeds.  Without SDS the seed only draws the collision SDFs' surface
+samples, yet the contact scenes' trajectories are chaotic at that level: one seed's contact means move by
+about ±0.25 cm (docs/departures.md, "How much the benchmark's means move").  The per-seed group means are
+reported beside the mean.
+
 ``--body gt`` (the oracle-body run): init-human imports each scene's ground-truth body
 (``--body-params gt/body.npz``) instead of fitting it; everything else is the same.  It separates
 what init-object / optimize / to-mesh do from the error of the monocular body fit and writes
@@ -43,6 +50,7 @@ for var, sub in {"ANNY_CACHE_DIR": "anny", "WARP_CACHE_PATH": "warp", "HF_HOME":
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 METRIC_KEYS = ("cd_human_cm", "cd_object_cm", "contact_f1", "collision_pct")
+UPSTREAM = ("ingest", "caption", "init-human", "init-object", "inpaint-bg")  # what the seed copies share
 LABELS = {"cd_human_cm": "CD_human ↓", "cd_object_cm": "CD_object ↓", "contact_f1": "Contact ↑",
           "collision_pct": "Collision (%) ↓"}
 
@@ -65,17 +73,33 @@ def _mean(values):
     return statistics.fmean(vals) if vals else None
 
 
+def mean_metrics(runs: list[dict]) -> dict:
+    """The per-key mean of several metric dicts: numbers averaged (None where no run has one), any other value
+    (the alignment's description) taken from the first run."""
+    keys = list(dict.fromkeys(k for m in runs for k in m))
+
+    def number(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    return {k: _mean(m.get(k) for m in runs) if any(number(m.get(k)) for m in runs) else runs[0].get(k) for k in keys}
+
+
 def summarize(rows: list[dict]) -> dict:
-    """Per group (contact / non-contact): mean of each metric before and after, and counts."""
+    """Per group (contact / non-contact): mean of each metric before and after, and counts; with several
+    optimize seeds also each seed's group means (``after_by_seed``, seeds every row of the group has)."""
     out = {}
     for group in ("contact", "non-contact"):
         sel = [r for r in rows if r["group"] == group and r.get("after") and r.get("before")]
+        seeds = sorted(set.intersection(*(set(r["after_by_seed"]) for r in sel)), key=int) \
+            if sel and all(r.get("after_by_seed") for r in sel) else []
         out[group] = {
             "n": len(sel),
             "before": {k: _mean(r["before"].get(k) for r in sel) for k in METRIC_KEYS},
             "after": {k: _mean(r["after"].get(k) for r in sel) for k in METRIC_KEYS},
             "after_best_depth": {"cd_object_cm": _mean((r.get("after_best_depth") or {}).get("cd_object_cm")
                                                        for r in sel)},
+            "after_by_seed": {sd: {k: _mean(r["after_by_seed"][sd].get(k) for r in sel) for k in METRIC_KEYS}
+                              for sd in seeds},
         }
     return out
 
@@ -125,12 +149,40 @@ def best_depth_paragraph(summary: dict) -> str:
             + "; ".join(parts) + ".")
 
 
+def scene_seconds(row: dict) -> float:
+    """A scene's wall time: its pipeline run plus the other optimize seeds' optimize + to-mesh."""
+    return sum(row.get("seconds", {}).values()) + sum(sum(v.values()) for v in row.get("seconds_other_seeds", {}).values())
+
+
+def seed_table(summary: dict) -> list[str]:
+    """Markdown lines: each optimize seed's group means after optimize, and their mean (what the checks use)."""
+    c, n = summary["contact"], summary["non-contact"]
+    seeds = list(c.get("after_by_seed") or {})
+    if len(seeds) < 2:
+        return []
+    lines = ["", f"*After optim.* is the mean over {len(seeds)} optimize seeds (`--optimize-seeds`); per seed:", "",
+             "| optimize seed | contact CD_object ↓ | contact Contact ↑ (gain) | contact Collision (%) ↓ "
+             "| non-contact CD_object ↓ |", "|---|---|---|---|---|"]
+    f1_before = c["before"]["contact_f1"]
+
+    def row(name, ca, na):
+        gain = "" if ca.get("contact_f1") is None or f1_before is None else f" ({ca['contact_f1'] - f1_before:+.4f})"
+        return (f"| {name} | {_fmt(ca.get('cd_object_cm'))} | {_fmt(ca.get('contact_f1'))}{gain} | "
+                f"{_fmt(ca.get('collision_pct'))} | {_fmt(na.get('cd_object_cm'))} |")
+
+    for sd in seeds:
+        lines.append(row(sd, c["after_by_seed"][sd], (n.get("after_by_seed") or {}).get(sd, {})))
+    lines.append(row("**mean**", c["after"], n["after"]))
+    return lines
+
+
 def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     lines = [
         "# Synthetic HOI benchmark (`make bench-hoi`)" + (", ground-truth body" if meta.get("body") == "gt" else ""),
         "",
         f"{meta['n_scenes']} seeded synthetic scenes (`stages.synth`), {meta['size']}² images, embedded (offline, CPU) "
-        f"backends, optimize steps: {meta['steps'] or 'stage default'}; generated {meta['date']} in "
+        f"backends, optimize steps: {meta['steps'] or 'stage default'}, optimize seeds per scene: "
+        f"{meta.get('optimize_seeds', 1)}; generated {meta['date']} in "
         f"{meta['total_s'] / 60:.1f} min on {meta['machine']}.",
         "Metrics as in the paper (section 4.2), root-aligned: CD in cm (sum of both directed mean distances, "
         "10k surface samples), Contact = F1 of human vertices within 5 cm of the object, Collision = % of "
@@ -153,21 +205,25 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     for desc, ok, vals in chk:
         mark = "n/a" if ok is None else ("PASS" if ok else "FAIL")
         lines.append(f"- {mark}: {desc} ({vals})")
+    lines += seed_table(summary)
     lines += ["", best_depth_paragraph(summary)]
     lines += ["", "Per scene:", "", "| scene | seed | object | " + " | ".join(
-        f"{LABELS[k]} before → after" for k in METRIC_KEYS) + " | CD_object, best depth (k) | time (s) |",
-        "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 2)]
+        f"{LABELS[k]} before → after" for k in METRIC_KEYS) + " | CD_object after, per optimize seed "
+        "| CD_object, best depth (k) | time (s) |",
+        "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 3)]
     for r in rows:
         cells = []
         for k in METRIC_KEYS:
             b = (r.get("before") or {}).get(k)
             a = (r.get("after") or {}).get(k)
             cells.append(f"{_fmt(b)} → {_fmt(a)}")
+        by_seed = r.get("after_by_seed") or {}
+        cells.append(" / ".join(_fmt(m.get("cd_object_cm")) for m in by_seed.values()) or "—")
         bd = r.get("after_best_depth") or {}
         cells.append(f"{_fmt(bd.get('cd_object_cm'))} ({bd['k']:.3f})" if bd else "—")
         err = f" ({r['error']})" if r.get("error") else ""
         lines.append(f"| {r['scenario']}{err} | {r['seed']} | {r.get('object', '')} | " + " | ".join(cells)
-                     + f" | {sum(r.get('seconds', {}).values()):.0f} |")
+                     + f" | {scene_seconds(r):.0f} |")
     stage_names = sorted({k for r in rows for k in r.get("seconds", {})}, key=lambda k: list(rows[0]["seconds"]).index(k)
                          if k in rows[0].get("seconds", {}) else 99)
     lines += ["", "Median time per stage (s):", "", "| " + " | ".join(stage_names) + " |",
@@ -193,11 +249,17 @@ def main() -> int:
     ap.add_argument("--force", action="store_true", help="rerun every stage")
     ap.add_argument("--fit-starts", type=int, default=None, help="init-human multi-start count (default: the stage's)")
     ap.add_argument("--fit-steps", type=int, default=None, help="init-human final fit steps (default: the stage's)")
+    ap.add_argument("--optimize-seeds", type=int, default=3,
+                    help="optimize + to-mesh runs per scene (seeds 0..N-1); a scene's *after* is their mean")
     args = ap.parse_args()
+    if args.optimize_seeds < 1:
+        print("error: --optimize-seeds must be >= 1", file=sys.stderr)
+        return 2
     if args.work is None:
         args.work = ROOT / ".cache" / ("bench_hoi_gt_body" if args.body == "gt" else "bench_hoi")
     extra = {"init-human": {k: v for k, v in (("starts", args.fit_starts), ("steps", args.fit_steps)) if v is not None}}
 
+    from stages.synth.metrics import score_final_state
     from stages.synth.recipes import CONTACT
     from stages.synth.scene import generate_scene, write_scene
     from tehor_cli.commands.demo import run_pipeline_on_scene
@@ -218,9 +280,15 @@ def main() -> int:
             run = run_pipeline_on_scene(folder / "scene", folder / "ws", optimize_steps=args.steps, force=args.force,
                                         extra=scene_extra(extra, folder / "scene", args.body))
             row["seconds"] |= run.seconds
-            row["before"], row["after"] = run.before, run.after
+            row["before"] = run.before
             if run.after:
-                row["after_best_depth"] = after_best_depth(folder)
+                after, best = {"0": run.after}, {"0": after_best_depth(folder / "ws")}
+                for sd in range(1, args.optimize_seeds):
+                    ws_sd, secs = seed_workspace(folder, sd, force=args.force)
+                    after[str(sd)], best[str(sd)] = score_final_state(ws_sd, folder / "scene" / "gt"), after_best_depth(ws_sd)
+                    row.setdefault("seconds_other_seeds", {})[str(sd)] = secs
+                row["after"], row["after_by_seed"] = mean_metrics(list(after.values())), after
+                row["after_best_depth"] = {**mean_metrics(list(best.values())), "by_seed": best}
             if args.body == "fit" and not picture_done and row["group"] == "contact" and run.before and run.after:
                 write_picture(folder, scene, args.docs / "images" / "hoi_example.png")
                 picture_done = True
@@ -233,12 +301,47 @@ def main() -> int:
     return 0
 
 
-def after_best_depth(folder: Path) -> dict:
-    """``best_object_depth`` of a scene's final state (``{"cd_object_cm", "k"}``)."""
+def after_best_depth(ws: Path) -> dict:
+    """``best_object_depth`` of a scene workspace's final state (``{"cd_object_cm", "k"}``); the scene's
+    ground truth is ``ws/../scene/gt``."""
     from stages.synth.metrics import best_object_depth, final_state
 
-    human, obj, root = final_state(folder / "ws")
-    return best_object_depth(human, obj, folder / "scene" / "gt", pred_root=root)
+    human, obj, root = final_state(ws)
+    return best_object_depth(human, obj, ws.parent / "scene" / "gt", pred_root=root)
+
+
+def _upstream_outputs(ws: Path) -> dict:
+    stages = json.loads((ws / "manifest.json").read_text()).get("stages", {}) if (ws / "manifest.json").is_file() else {}
+    return {name: (stages.get(name) or {}).get("outputs") for name in UPSTREAM}
+
+
+def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, dict]:
+    """Run optimize ``--seed seed`` + to-mesh in ``folder/ws-seed<seed>``, a copy of ``folder/ws``'s init
+    (every UPSTREAM output; optimize's other params as the pipeline ran them).  The copy is made again
+    when ``ws``'s init changed or ``force``; otherwise the runner skips what is up to date.
+    Returns (workspace, seconds per stage)."""
+    import shutil
+
+    from tehor_cli.manifest import Manifest
+    from tehor_cli.pipeline import get_stage, replay_params, with_overrides
+    from tehor_cli.runner import run_stage
+
+    src, dst = folder / "ws", folder / f"ws-seed{seed}"
+    if force or not dst.is_dir() or _upstream_outputs(src) != _upstream_outputs(dst):
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".tehor.lock", ".tmp-*", "optimize", "mesh",
+                                                                "eval.json", "demo_metrics.json"))
+    seconds = {}
+    for name in ("optimize", "to-mesh"):
+        stage = get_stage(name)
+        params = replay_params(stage, Manifest(src))
+        if name == "optimize":
+            params = with_overrides(params, seed=seed)
+        t = time.perf_counter()
+        run_stage(stage, dst, params, force=force)
+        seconds[name] = time.perf_counter() - t
+    return dst, seconds
 
 
 def scene_extra(extra: dict, scene_dir: Path, body: str) -> dict:
@@ -254,7 +357,8 @@ def report(rows: list[dict], args, total_s: float, extra: dict, final: bool) -> 
     chk = checks(summary)
     meta = {"n_scenes": len(rows), "size": args.size, "steps": args.steps, "date": time.strftime("%Y-%m-%d %H:%M"),
             "total_s": total_s, "machine": f"{os.cpu_count()} CPU cores (shared)", "stage_overrides": extra,
-            "body": args.body, "complete": final}
+            "body": args.body, "complete": final,
+            "optimize_seeds": args.optimize_seeds}
     stem = "results_gt_body" if args.body == "gt" else "results"
     args.docs.mkdir(parents=True, exist_ok=True)
     (args.docs / f"{stem}.json").write_text(json.dumps(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -63,11 +64,36 @@ def test_demo_end_to_end_small(tmp_path):
     for key in ("cd_human_cm", "cd_object_cm", "contact_f1"):
         assert run.after[key] == pytest.approx(ev[key], rel=1e-6, abs=1e-9), key
     assert run.after["collision_pct"] == pytest.approx(ev["collision_percent"], abs=1e-6)
+    # bench/hoi.py's other optimize seeds: a copy that shares the init, its own optimize seed and final state
+    seed_workspace = _bench_hoi().seed_workspace
+    ws1, secs = seed_workspace(run.ws.parent, 1)
+    assert ws1 == run.ws.parent / "ws-seed1" and set(secs) == {"optimize", "to-mesh"}
+    for f in ("human/body.npz", "object/pose.json", "background.png"):
+        assert (ws1 / f).read_bytes() == (run.ws / f).read_bytes(), f
+    m0, m1 = (json.loads((w / "manifest.json").read_text())["stages"] for w in (run.ws, ws1))
+    assert m0["optimize"]["params"]["seed"] == 0 and m1["optimize"]["params"]["seed"] == 1
+    assert {k: v for k, v in m1["optimize"]["params"].items() if k != "seed"} == \
+        {k: v for k, v in m0["optimize"]["params"].items() if k != "seed"}  # the pipeline's other settings
+    assert (ws1 / "mesh" / "object_mesh.obj").is_file()
+    mtime = (ws1 / "optimize" / "object_pose.json").stat().st_mtime_ns
+    seed_workspace(run.ws.parent, 1)  # nothing changed: the runner skips both stages
+    assert (ws1 / "optimize" / "object_pose.json").stat().st_mtime_ns == mtime
     # --gt-body: init-human imports the scene's true body (CD_human 0 before optimize), the rest reruns
     gt = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, quick=True, gt_body=True)
     assert gt.before["cd_human_cm"] == pytest.approx(0.0, abs=1e-3)
     assert run.before["cd_human_cm"] > 0.5
     assert gt.after is not None and gt.after["contact_f1"] is not None
+    seed_workspace(run.ws.parent, 1)  # the init changed: the copy is made again from it
+    assert (ws1 / "human" / "body.npz").read_bytes() == (gt.ws / "human" / "body.npz").read_bytes()
+
+
+def _bench_hoi():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_hoi", Path(__file__).resolve().parents[1] / "bench" / "hoi.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def test_demo_regenerates_a_scene_written_by_another_generator(tmp_path, monkeypatch):

@@ -156,3 +156,24 @@ def test_best_depth_diagnostic_and_the_f1_threshold_shown(hoi):
     assert "contact 15.000 → 10.000 cm (0.200 × before)" in md
     assert "| 12.000 (0.950) |" in md and "| 8.000 (1.020) |" in md
     assert "best depth" not in hoi.best_depth_paragraph(hoi.summarize([_row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5))]))
+
+
+def test_several_optimize_seeds_are_averaged_and_shown_per_seed(hoi):
+    a = hoi.mean_metrics([{"cd_object_cm": 4.0, "contact_f1": None, "alignment": "root"},
+                          {"cd_object_cm": 6.0, "contact_f1": 0.5, "alignment": "root"}])
+    assert a == {"cd_object_cm": 5.0, "contact_f1": 0.5, "alignment": "root"}
+    rows = [_row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5)), _row("contact", (6, 60, 0.3, 1.0), (5, 10, 0.8, 0.0)),
+            _row("non-contact", (6, 30, None, 0.0), (5, 35, None, 0.0))]
+    for r, by in zip(rows, ([20, 24], [10, 12], [35, 35]), strict=True):
+        r["after_by_seed"] = {str(k): {**r["after"], "cd_object_cm": v} for k, v in enumerate(by)}
+    s = hoi.summarize(rows)
+    assert s["contact"]["after_by_seed"]["0"]["cd_object_cm"] == pytest.approx(15.0)
+    assert s["contact"]["after_by_seed"]["1"]["cd_object_cm"] == pytest.approx(18.0)
+    table = "\n".join(hoi.seed_table(s))
+    assert "mean over 2 optimize seeds" in table and "| 1 | 18.000 | 0.700 (+0.4500)" in table
+    assert hoi.seed_table(hoi.summarize(rows[:1] + [_row("contact", (6, 60, 0.3, 1.0), (5, 10, 0.8, 0.0))])) == []
+    md = hoi.markdown(s, rows, hoi.checks(s), {"n_scenes": 3, "size": 64, "steps": 5, "date": "d", "total_s": 6,
+                                               "machine": "m", "optimize_seeds": 2})
+    assert "20.000 / 24.000" in md and "optimize seeds per scene: 2" in md
+    rows[0]["seconds_other_seeds"] = {"1": {"optimize": 2.0, "to-mesh": 0.5}}
+    assert hoi.scene_seconds(rows[0]) == pytest.approx(3.5)
