@@ -17,7 +17,7 @@ export TRANSFORMERS_OFFLINE := 1
 export PYTHONDONTWRITEBYTECODE := 1
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: help install install-mediapipe test test-slow demo bench bench-render bench-hoi lint clean
+.PHONY: help install install-mediapipe test test-slow demo bench bench-render bench-hoi bench-hoi-heldout lint clean
 
 help:  ## list targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*?## "}{printf "  \033[36m%-18s\033[0m %s\n", $$1, $$2}'
@@ -56,6 +56,9 @@ bench-hoi: $(STAMP)  ## synthetic HOI benchmark (Table 1 style; fitted and groun
 	$(PY) bench/hoi.py $(HOI_ARGS)
 	$(PY) bench/hoi.py $(HOI_ARGS) --body gt
 	$(PY) bench/relation_prior.py $(HOI_ARGS)
+
+bench-hoi-heldout: $(STAMP)  ## the same benchmark on 12 held-out scenes (seeds 2 and 3), regenerates docs/results_from_seed2*
+	$(PY) bench/hoi.py $(HOI_ARGS) --first-seed 2
 
 lint: $(STAMP)  ## ruff
 	$(VENV)/bin/ruff check tehor_cli stages tests bench

@@ -55,17 +55,24 @@ LABELS = {"cd_human_cm": "CD_human ↓", "cd_object_cm": "CD_object ↓", "conta
           "collision_pct": "Collision (%) ↓"}
 
 
-def scene_list(n: int) -> list[tuple[str, int]]:
-    """(scenario, seed) pairs: every scenario with seed 0, then contact scenarios with seeds 1, 2, ... (round robin)."""
+def scene_list(n: int, first_seed: int = 0) -> list[tuple[str, int]]:
+    """(scenario, seed) pairs: every scenario with seed ``first_seed``, then contact scenarios with the next
+    seeds (round robin; every second round all scenarios)."""
     from stages.synth.recipes import CONTACT, NON_CONTACT
 
-    order = [(s, 0) for s in CONTACT + NON_CONTACT]
-    seed = 1
+    order = [(s, first_seed) for s in CONTACT + NON_CONTACT]
+    seed = first_seed + 1
     while len(order) < n:
-        for s in CONTACT + NON_CONTACT if seed % 2 == 0 else CONTACT:
+        for s in CONTACT + NON_CONTACT if (seed - first_seed) % 2 == 0 else CONTACT:
             order.append((s, seed))
         seed += 1
     return order[:n]
+
+
+def run_name(body: str, first_seed: int) -> str:
+    """The stem of a run's docs (``results``, ``results_gt_body``, ``results_from_seed2``, ...) and of its
+    workspace folder under .cache (``bench_hoi``, ``bench_hoi_gt_body``, ``bench_hoi_from_seed2``, ...)."""
+    return ("_gt_body" if body == "gt" else "") + (f"_from_seed{first_seed}" if first_seed else "")
 
 
 def _mean(values):
@@ -178,7 +185,8 @@ def seed_table(summary: dict) -> list[str]:
 
 def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     lines = [
-        "# Synthetic HOI benchmark (`make bench-hoi`)" + (", ground-truth body" if meta.get("body") == "gt" else ""),
+        "# Synthetic HOI benchmark (`make bench-hoi`)" + (", ground-truth body" if meta.get("body") == "gt" else "")
+        + (f", held-out scenes (seeds from {meta['first_seed']})" if meta.get("first_seed") else ""),
         "",
         f"{meta['n_scenes']} seeded synthetic scenes (`stages.synth`), {meta['size']}² images, embedded (offline, CPU) "
         f"backends, optimize steps: {meta['steps'] or 'stage default'}, optimize seeds per scene: "
@@ -230,7 +238,7 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
               "|" + "---|" * len(stage_names),
               "| " + " | ".join(f"{statistics.median([r['seconds'][k] for r in rows if k in r.get('seconds', {})]):.1f}"
                                 for k in stage_names) + " |"]
-    if meta.get("body") != "gt":
+    if meta.get("body") != "gt" and not meta.get("first_seed"):
         lines += ["", "![input | before | after | turntable frame](images/hoi_example.png)"]
     lines += [""]
     return "\n".join(lines)
@@ -244,19 +252,23 @@ def main() -> int:
     ap.add_argument("--body", choices=("fit", "gt"), default="fit",
                     help="fit: init-human fits the body (the pipeline); gt: it imports the scene's ground-truth body")
     ap.add_argument("--work", type=Path, default=None,
-                    help="scenes and workspaces (default .cache/bench_hoi, or .cache/bench_hoi_gt_body with --body gt)")
+                    help="scenes and workspaces (default .cache/bench_hoi, .cache/bench_hoi_gt_body with --body gt, "
+                         "..._from_seed<K> with --first-seed K)")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs", help="where results.{json,md} and images/ go")
     ap.add_argument("--force", action="store_true", help="rerun every stage")
     ap.add_argument("--fit-starts", type=int, default=None, help="init-human multi-start count (default: the stage's)")
     ap.add_argument("--fit-steps", type=int, default=None, help="init-human final fit steps (default: the stage's)")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="scene seeds start here: 0 is the benchmark; another value gives a held-out set of scenes "
+                         "(docs/results_from_seed<K>.*) to check that a change found on the benchmark carries over")
     ap.add_argument("--optimize-seeds", type=int, default=3,
                     help="optimize + to-mesh runs per scene (seeds 0..N-1); a scene's *after* is their mean")
     args = ap.parse_args()
-    if args.optimize_seeds < 1:
-        print("error: --optimize-seeds must be >= 1", file=sys.stderr)
+    if args.optimize_seeds < 1 or args.first_seed < 0:
+        print("error: --optimize-seeds must be >= 1 and --first-seed >= 0", file=sys.stderr)
         return 2
     if args.work is None:
-        args.work = ROOT / ".cache" / ("bench_hoi_gt_body" if args.body == "gt" else "bench_hoi")
+        args.work = ROOT / ".cache" / f"bench_hoi{run_name(args.body, args.first_seed)}"
     extra = {"init-human": {k: v for k, v in (("starts", args.fit_starts), ("steps", args.fit_steps)) if v is not None}}
 
     from stages.synth.metrics import score_final_state
@@ -267,7 +279,7 @@ def main() -> int:
     rows: list[dict] = []
     t_all = time.perf_counter()
     picture_done = False
-    for i, (scenario, seed) in enumerate(scene_list(args.scenes)):
+    for i, (scenario, seed) in enumerate(scene_list(args.scenes, args.first_seed)):
         folder = args.work / f"{i:02d}-{scenario}-s{seed}"
         print(f"[{i + 1}/{args.scenes}] {scenario} seed {seed}", flush=True)
         row: dict = {"scenario": scenario, "seed": seed}
@@ -289,7 +301,7 @@ def main() -> int:
                     row.setdefault("seconds_other_seeds", {})[str(sd)] = secs
                 row["after"], row["after_by_seed"] = mean_metrics(list(after.values())), after
                 row["after_best_depth"] = {**mean_metrics(list(best.values())), "by_seed": best}
-            if args.body == "fit" and not picture_done and row["group"] == "contact" and run.before and run.after:
+            if args.body == "fit" and not args.first_seed and not picture_done and row["group"] == "contact" and run.before and run.after:
                 write_picture(folder, scene, args.docs / "images" / "hoi_example.png")
                 picture_done = True
         except Exception as e:  # keep benchmarking the other scenes; the row records the failure
@@ -358,8 +370,8 @@ def report(rows: list[dict], args, total_s: float, extra: dict, final: bool) -> 
     meta = {"n_scenes": len(rows), "size": args.size, "steps": args.steps, "date": time.strftime("%Y-%m-%d %H:%M"),
             "total_s": total_s, "machine": f"{os.cpu_count()} CPU cores (shared)", "stage_overrides": extra,
             "body": args.body, "complete": final,
-            "optimize_seeds": args.optimize_seeds}
-    stem = "results_gt_body" if args.body == "gt" else "results"
+            "optimize_seeds": args.optimize_seeds, "first_seed": args.first_seed}
+    stem = "results" + run_name(args.body, args.first_seed)
     args.docs.mkdir(parents=True, exist_ok=True)
     (args.docs / f"{stem}.json").write_text(json.dumps(
         {"meta": meta, "summary": summary, "checks": [{"check": d, "passed": ok, "values": v} for d, ok, v in chk],

@@ -32,6 +32,11 @@ def test_scene_list_covers_every_scenario(hoi):
     assert {s for s, _ in scenes} == set(SCENARIOS)
     assert sum(s in CONTACT for s, _ in scenes) >= 5 and sum(s in NON_CONTACT for s, _ in scenes) >= 5
     assert len(set(hoi.scene_list(40))) == 40
+    held_out = hoi.scene_list(12, first_seed=2)
+    assert [s for s, _ in held_out] == [s for s, _ in scenes]  # the same recipes
+    assert {seed for _, seed in held_out} == {2, 3} and not set(held_out) & set(scenes)
+    assert hoi.run_name("fit", 0) == "" and hoi.run_name("gt", 0) == "_gt_body"
+    assert hoi.run_name("fit", 2) == "_from_seed2" and hoi.run_name("gt", 2) == "_gt_body_from_seed2"
 
 
 def _row(group, before, after):
@@ -73,6 +78,8 @@ def test_gt_body_run_imports_each_scenes_body_and_says_so(hoi, tmp_path):
     md = hoi.markdown(s, [], hoi.checks(s), {**meta, "body": "gt"})
     assert "ground-truth body" in md and "hoi_example.png" not in md
     assert "hoi_example.png" in hoi.markdown(s, [], hoi.checks(s), meta)
+    held = hoi.markdown(s, [], hoi.checks(s), {**meta, "first_seed": 2})
+    assert "held-out scenes (seeds from 2)" in held and "hoi_example.png" not in held
 
 
 def test_checks_without_data(hoi):
