@@ -111,12 +111,15 @@ def run_stage(
         t0 = time.perf_counter()
         info(f"[bold cyan]▶ {stage.name}[/] ({plan.backend})")
         try:
+            from stages.core.determinism import deterministic_on_cpu
+
             with RichProgress(log) as progress:
                 ctx = StageContext(
                     ws=ws, out=tmp, stage=stage.name, log=log, progress=progress,
                     device=device or device_default(), verbose=STATE["verbose"],
                 )
-                result = stage.run(ctx, params)
+                with deterministic_on_cpu(ctx.device):  # bit-reproducible CPU runs (stages.core.determinism)
+                    result = stage.run(ctx, params)
             if not isinstance(result, StageResult):
                 result = StageResult(backend=plan.backend)
             missing = [rel for rel in stage.outputs if not (tmp / rel).is_file()]
