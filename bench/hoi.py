@@ -50,7 +50,6 @@ for var, sub in {"ANNY_CACHE_DIR": "anny", "WARP_CACHE_PATH": "warp", "HF_HOME":
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 METRIC_KEYS = ("cd_human_cm", "cd_object_cm", "contact_f1", "collision_pct")
-UPSTREAM = ("ingest", "caption", "init-human", "init-object", "inpaint-bg")  # what the seed copies share
 LABELS = {"cd_human_cm": "CD_human ↓", "cd_object_cm": "CD_object ↓", "contact_f1": "Contact ↑",
           "collision_pct": "Collision (%) ↓"}
 
@@ -323,14 +322,18 @@ def after_best_depth(ws: Path) -> dict:
 
 
 def _upstream_outputs(ws: Path) -> dict:
+    """The manifest's outputs of every stage before optimize (what the seed copies share)."""
+    from tehor_cli.pipeline import stage_names
+
+    names = stage_names()
     stages = json.loads((ws / "manifest.json").read_text()).get("stages", {}) if (ws / "manifest.json").is_file() else {}
-    return {name: (stages.get(name) or {}).get("outputs") for name in UPSTREAM}
+    return {name: (stages.get(name) or {}).get("outputs") for name in names[:names.index("optimize")]}
 
 
 def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, dict]:
     """Run optimize ``--seed seed`` + to-mesh in ``folder/ws-seed<seed>``, a copy of ``folder/ws``'s init
-    (every UPSTREAM output; optimize's other params as the pipeline ran them).  The copy is made again
-    when ``ws``'s init changed or ``force``; otherwise the runner skips what is up to date.
+    (every output of the stages before optimize; optimize's other params as the pipeline ran them).  The
+    copy is made again when ``ws``'s init changed or ``force``; otherwise the runner skips what is up to date.
     Returns (workspace, seconds per stage)."""
     import shutil
 

@@ -31,3 +31,17 @@ def stage_ctx(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     return StageContext(ws=ws, out=out, stage="test")
+
+
+@pytest.fixture(scope="session")
+def bench_module():
+    """``bench_module(name)``: bench/<name>.py imported as a module (bench/ is scripts, not a package)."""
+    import importlib.util
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import json
-from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -43,7 +42,7 @@ def _missing_stages() -> list[str]:
     return missing
 
 
-def test_demo_end_to_end_small(tmp_path):
+def test_demo_end_to_end_small(tmp_path, bench_module):
     """The cheapest contact scene at 128², few optimize steps: every stage runs and both columns are filled."""
     missing = _missing_stages()
     if missing:
@@ -65,7 +64,7 @@ def test_demo_end_to_end_small(tmp_path):
         assert run.after[key] == pytest.approx(ev[key], rel=1e-6, abs=1e-9), key
     assert run.after["collision_pct"] == pytest.approx(ev["collision_percent"], abs=1e-6)
     # bench/hoi.py's other optimize seeds: a copy that shares the init, its own optimize seed and final state
-    seed_workspace = _bench_hoi().seed_workspace
+    seed_workspace = bench_module("hoi").seed_workspace
     ws1, secs = seed_workspace(run.ws.parent, 1)
     assert ws1 == run.ws.parent / "ws-seed1" and set(secs) == {"optimize", "to-mesh"}
     for f in ("human/body.npz", "object/pose.json", "background.png"):
@@ -85,15 +84,6 @@ def test_demo_end_to_end_small(tmp_path):
     assert gt.after is not None and gt.after["contact_f1"] is not None
     seed_workspace(run.ws.parent, 1)  # the init changed: the copy is made again from it
     assert (ws1 / "human" / "body.npz").read_bytes() == (gt.ws / "human" / "body.npz").read_bytes()
-
-
-def _bench_hoi():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_hoi", Path(__file__).resolve().parents[1] / "bench" / "hoi.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_demo_regenerates_a_scene_written_by_another_generator(tmp_path, monkeypatch):

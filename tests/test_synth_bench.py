@@ -2,26 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import trimesh
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _bench_module(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
 
 @pytest.fixture(scope="module")
-def hoi():
-    return _bench_module("hoi")
+def hoi(bench_module):
+    return bench_module("hoi")
 
 
 def test_scene_list_covers_every_scenario(hoi):
@@ -109,8 +97,8 @@ def test_comparison_strip_shows_the_difference():
 
 
 @pytest.fixture(scope="module")
-def relation_bench():
-    return _bench_module("relation_prior")
+def relation_bench(bench_module):
+    return bench_module("relation_prior")
 
 
 def test_relation_bench_summary_and_table(relation_bench):
