@@ -39,7 +39,9 @@ def _check(tmp_path, size: int, n_human: int, n_object: int, steps: int, paper_l
 
 
 def test_perturbed_object_pose_is_recovered_small(tmp_path):
-    _check(tmp_path, size=64, n_human=2500, n_object=800, steps=60)
+    # 100 steps since the human rate went back to the paper's 1e-4 (session 9): at 60 steps the object
+    # ends 9.3 cm off (a 46 % cut; 1.8 cm at the old 1e-3), at 100 steps 4.4 cm
+    _check(tmp_path, size=64, n_human=2500, n_object=800, steps=100)
 
 
 @pytest.mark.slow

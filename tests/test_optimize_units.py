@@ -11,7 +11,13 @@ import torch
 
 from stages.core.gaussians import similarity_transform
 from stages.core.rotations import matrix_to_quat
-from stages.optimize.losses import LossWeights, contact_loss, contact_loss_reference
+from stages.optimize.losses import (
+    LossWeights,
+    contact_loss,
+    contact_loss_reference,
+    recon_mask_amodal,
+    recon_mask_amodal_reference,
+)
 from stages.optimize.pose import (
     ObjectPose,
     matrix_to_rotation_6d,
@@ -88,6 +94,22 @@ def test_contact_loss_matches_dense_reference_forward_and_grad():
     # distances over tau do not count
     far = contact_loss(torch.zeros(4, 3), torch.ones(4, 3), 0.1)
     assert float(far) == 0.0
+
+
+def test_amodal_mask_matches_per_pixel_reference_forward_and_grad():
+    gen = torch.Generator().manual_seed(5)
+    ah, ao = torch.rand(9, 11, generator=gen).requires_grad_(True), torch.rand(9, 11, generator=gen).requires_grad_(True)
+    mh, mo = (torch.rand(9, 11, generator=gen) > 0.5).float(), (torch.rand(9, 11, generator=gen) > 0.6).float()
+    mo[mh > 0] = 0.0  # masks are disjoint, as ingest writes them
+    ah2, ao2 = ah.detach().clone().requires_grad_(True), ao.detach().clone().requires_grad_(True)
+    a, b = recon_mask_amodal(ah, ao, mh, mo), recon_mask_amodal_reference(ah2, ao2, mh, mo)
+    torch.testing.assert_close(a, b)
+    a.backward()
+    b.backward()
+    torch.testing.assert_close(ah.grad, ah2.grad)
+    torch.testing.assert_close(ao.grad, ao2.grad)
+    # no error where the other group's mask is: the human's alpha there, the object's on the human mask
+    assert float(ah.grad[mo > 0].abs().sum()) == 0.0 and float(ao.grad[mh > 0].abs().sum()) == 0.0
 
 
 def test_loss_plot_and_csv(tmp_path):
@@ -285,6 +307,28 @@ def test_contact_object_grad_scales_only_the_objects_share(tiny_ws):
         assert grads[0.0][k].abs().sum() == 0
     for a in (0.25, 0.0):
         torch.testing.assert_close(grads[a][2], grads[1.0][2])
+
+
+def test_amodal_mask_lets_an_object_cover_the_human_mask_for_free(tiny_ws):
+    """mask_mode "amodal": the object rendered over pixels the image shows as human costs nothing (it may be
+    hidden there) and moves no object parameter through the human's silhouette; "composite" charges both
+    silhouettes for it.  Masks emptied except the human's, so every object-pose gradient of L_mask comes
+    from that overlap."""
+    ws, _ = tiny_ws
+    only_mask = LossWeights(rgb=0.0, mask=1.0, appr=0.0, contact=0.0, collision=0.0)
+    grads = {}
+    for mode in ("composite", "amodal"):
+        loop = _loop(ws, weights=only_mask, mask_mode=mode)
+        t = loop.targets
+        with torch.no_grad():  # the human mask: everything the posed object covers in the front view
+            obj_alpha = loop._render_alone(loop.scene.forward().image_object)
+        t.human_mask = (obj_alpha > 0).float()
+        t.object_mask = torch.zeros_like(t.human_mask)
+        terms, _ = loop.losses(loop.scene.forward(), 0)
+        loop.total(terms).backward()
+        grads[mode] = loop.scene.pose.t.grad.abs().sum() + loop.scene.pose.log_s.grad.abs().sum()
+    assert grads["composite"] > 0
+    assert float(grads["amodal"]) == 0.0
 
 
 def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):

@@ -26,7 +26,7 @@ from stages.core.geometry.collision import DeformingSDF, RigidSDF, collision_los
 from stages.core.geometry.sdf import VoxelSDF
 from stages.core.guidance.base import Guidance, NoGuidance
 from stages.core.render import render
-from stages.optimize.losses import TERMS, LossWeights, contact_loss, recon_mask, recon_rgb
+from stages.optimize.losses import TERMS, LossWeights, contact_loss, recon_mask, recon_mask_amodal, recon_rgb
 from stages.optimize.scene import GROUPS, Scene, SceneForward
 from stages.optimize.views import sample_view
 
@@ -54,6 +54,9 @@ class OptimConfig:
     # scale of L_contact's gradient on the object (1: the paper's; the value and the gradient on the body
     # are unchanged): how far contact moves the object rather than the body
     contact_object_grad: float = 1.0
+    # L_mask: "composite" = each group's visible alpha in the front render (the paper's); "amodal" = each
+    # group rendered alone, its error ignored on the other's mask (recon_mask_amodal)
+    mask_mode: str = "composite"
     sdf_every: int = 10
     sdf_resolution: int = 32
     collision_reduction: str = "mean"
@@ -226,6 +229,22 @@ class Optimization:
         return render(g, torch.eye(4), t.K, t.width, t.height, background=t.background, groups=groups, n_groups=2,
                       backend=self.config.render_backend)
 
+    def _render_alone(self, g) -> torch.Tensor:
+        """Alpha (H, W) of one group's Gaussians rendered without the other (nothing hides them)."""
+        t = self.targets
+        return render(g, torch.eye(4), t.K, t.width, t.height, backend=self.config.render_backend).alpha
+
+    def _mask_term(self, fwd: SceneForward, front) -> torch.Tensor:
+        t = self.targets
+        if self.config.mask_mode == "amodal":
+            with self.timer("render"):
+                obj = fwd.object if fwd.image_object is None else fwd.image_object
+                human_alpha, object_alpha = self._render_alone(fwd.human), self._render_alone(obj)
+            with self.timer("losses"):
+                return recon_mask_amodal(human_alpha, object_alpha, t.human_mask, t.object_mask)
+        with self.timer("losses"):
+            return recon_mask(front.group_alpha, t.human_mask, t.object_mask)
+
     def losses(self, fwd: SceneForward, step: int) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
         """Unweighted loss terms (scalars) and diagnostics for one step."""
         w, t, info = self.config.weights, self.targets, {}
@@ -236,7 +255,7 @@ class Optimization:
                 front = self._render_front(fwd)
             with self.timer("losses"):
                 terms["rgb"] = recon_rgb(front.rgb, t.image)
-                terms["mask"] = recon_mask(front.group_alpha, t.human_mask, t.object_mask)
+            terms["mask"] = self._mask_term(fwd, front)
         if w.appr > 0 and not isinstance(self.guidance, NoGuidance):
             with self.timer("render"):
                 spine = fwd.body.joints[self.scene.body.joint_index("spine")]

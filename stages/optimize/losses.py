@@ -43,6 +43,29 @@ def recon_mask(group_alpha: torch.Tensor, human_mask: torch.Tensor, object_mask:
     return ((group_alpha[0] - human_mask) ** 2).mean() + ((group_alpha[1] - object_mask) ** 2).mean()
 
 
+def recon_mask_amodal(human_alpha: torch.Tensor, object_alpha: torch.Tensor, human_mask: torch.Tensor,
+                      object_mask: torch.Tensor) -> torch.Tensor:
+    """Occlusion-aware L_mask (as in PHOSA): each group's silhouette rendered *alone* (H, W) — the other
+    group does not hide it — against its mask (H, W) in {0, 1}, its error ignored on the other's mask,
+    where the image cannot tell whether it is hidden behind the other.  Normalized by all H·W pixels, as
+    :func:`recon_mask`, so the weights are comparable."""
+    return (((human_alpha - human_mask) ** 2) * (1.0 - object_mask)).mean() + \
+        (((object_alpha - object_mask) ** 2) * (1.0 - human_mask)).mean()
+
+
+def recon_mask_amodal_reference(human_alpha, object_alpha, human_mask, object_mask) -> torch.Tensor:
+    """Slow reference of :func:`recon_mask_amodal`: per-pixel loop over the pixels each term counts."""
+    h, w = human_mask.shape
+    total = human_alpha.sum() * 0.0
+    for i in range(h):
+        for j in range(w):
+            if object_mask[i, j] < 0.5:
+                total = total + (human_alpha[i, j] - human_mask[i, j]) ** 2
+            if human_mask[i, j] < 0.5:
+                total = total + (object_alpha[i, j] - object_mask[i, j]) ** 2
+    return total / (h * w)
+
+
 def contact_loss(human_points: torch.Tensor, object_points: torch.Tensor, tau: float = CONTACT_TAU) -> torch.Tensor:
     """(1/|V_hc|) Σ d(v_h, V_o) · 1[d < τ]: human points (P, 3) of the contacting parts, object points (Q, 3)."""
     if human_points.shape[0] == 0 or object_points.shape[0] == 0:

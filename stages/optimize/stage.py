@@ -15,15 +15,16 @@ Backends (the text guidance of L_appr): ``sds`` (Stable Diffusion via diffusers,
 default id is in the local HF cache), else clip when a CLIP model is given, else none and says
 so once.
 
-Learning rates: the paper's (1e-2 object pose, 1e-4 human pose/shape, 1e-4 Gaussians) are
-available as ``--paper-lrs``.  The object's depth-scale along its viewing rays (``log_depth``, not in
-the paper) has its own group, rate ``--lr-object-depth`` (1e-2) and Adam eps (3e-3: weak gradients
-move it in proportion).  The defaults raise the human pose/shape rate to 1e-3 and keep the others: with
-1e-4, 200 Adam steps move a joint by at most ~1° and the root by ~2 cm, too little to correct the
-embedded (keypoint-fitted) body.  The synthetic check
-(tests/test_optimize_synthetic.py, 64², 60 steps, object perturbed 15 cm / 20°) passes with both:
-object Chamfer 17.0 cm -> 1.8 cm (defaults) and -> 4.7 cm (--paper-lrs), 0% human vertices inside
-(there the human starts at the truth, so the object pose rate, equal in both presets, carries it).
+Learning rates: the paper's (1e-2 object pose, 1e-4 human pose/shape, 1e-4 Gaussians) are the
+defaults; ``--paper-lrs`` pins all of them whatever else is given.  The object's depth-scale along its
+viewing rays (``log_depth``, not in the paper) has its own group, rate ``--lr-object-depth`` (1e-2) and
+Adam eps (3e-3: weak gradients move it in proportion).  Until session 9 the human pose/shape rate was
+1e-3 (the keypoint fit was worse then and 1e-4 could not correct it); on both the benchmark and the
+held-out scenes 1e-4 is now better on contact scenes (docs/departures.md "Back to the paper's human
+learning rate").  The synthetic check (tests/test_optimize_synthetic.py, object perturbed 15 cm /
+20°, the human at the truth): object Chamfer 17.0 cm -> 4.4 cm at 64² in 100 steps (at 1e-3 it took 60
+steps to reach 1.8 cm; why the body's rate matters here was not traced), -> 4.7 cm at 128² in 200
+steps, 0% human vertices inside.
 
 Contact-dependent option (docs/departures.md "Optimizer defaults"): captions without contact parts
 can optimize the object pose at ``lr_object_pose_noncontact`` (default None = ``lr_object_pose``).  ``tau_start`` enables a
@@ -80,7 +81,7 @@ class OptimizeParams:
     # (hold-both-hands' box slid 13 cm after one hand); its group's eps (OptimConfig.object_depth_eps,
     # 3e-3) keeps such weak pulls proportional (docs/departures.md "Object depth: its own Adam group")
     lr_object_depth: float = 1e-2
-    lr_human_pose: float = 1e-3
+    lr_human_pose: float = 1e-4  # the paper's (was 1e-3 until session 9: docs/departures.md)
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1  # final / initial learning rate (exponential decay)
     paper_lrs: bool = False
@@ -123,6 +124,9 @@ class OptimizeParams:
     # init-object took the object's depth from the contacting parts (depth_cues.from_contact), else 1 (the
     # paper's) — docs/departures.md "Contact moves the body after a contact init"
     contact_object_grad: float | None = None
+    # L_mask: "composite" (the paper's: each group's visible alpha in the front render) or "amodal" (each
+    # group rendered alone, its error ignored on the other's mask; docs/departures.md "Occlusion-aware L_mask")
+    mask_mode: str = "composite"
     guidance_scale: float = 15.0
     t_min: float = 0.02
     t_max: float = 0.98
@@ -183,6 +187,8 @@ def _validate(p: OptimizeParams) -> None:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
     if p.contact_object_grad is not None and not p.contact_object_grad >= 0:
         raise UsageError(f"optimize --contact-object-grad {p.contact_object_grad}: must be >= 0")
+    if p.mask_mode not in ("composite", "amodal"):
+        raise UsageError(f"optimize --mask-mode {p.mask_mode}: choose composite or amodal")
     if p.relation not in ("auto", "on", "off"):
         raise UsageError(f"optimize --relation {p.relation}: choose auto, on or off")
     if p.relation_depth_prior < 0:
@@ -525,7 +531,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                           relation=relation_weight(p, relations, has_contact))
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
                          tau_anneal=p.tau_anneal, contact_object_grad=contact_object_grad(p, loaded.object_depth_source),
-                         sdf_every=p.sdf_every,
+                         sdf_every=p.sdf_every, mask_mode=p.mask_mode,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
                          render_backend=p.renderer, seed=p.seed, **lrs)
     extra = {}

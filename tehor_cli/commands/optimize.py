@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
         lr_object_pose: float = typer.Option(1e-2, "--lr-object-pose", help="Adam lr of the object R, t, s"),
         lr_object_depth: float = typer.Option(1e-2, "--lr-object-depth",
                                               help="Adam lr of the object's depth along its viewing rays (log scale)"),
-        lr_human_pose: float = typer.Option(1e-3, "--lr-human-pose", help="Adam lr of body pose/shape/orient/transl"),
+        lr_human_pose: float = typer.Option(1e-4, "--lr-human-pose", help="Adam lr of body pose/shape/orient/transl"),
         lr_gaussians: float = typer.Option(1e-4, "--lr-gaussians", help="Adam lr of the Gaussian attributes"),
         lr_decay: float = typer.Option(0.1, "--lr-decay", help="final/initial lr ratio of the exponential decay"),
         paper_lrs: bool = typer.Option(False, "--paper-lrs", help="use the paper's lrs (1e-2, 1e-4, 1e-4; object depth 1e-2)"),
@@ -51,6 +51,9 @@ def register(app: typer.Typer) -> None:
         contact_object_grad: float = typer.Option(None, "--contact-object-grad",
                                                   help="scale of L_contact's gradient on the object, >= 0 (default: 0.1 "
                                                   "when init-object set the depth from the human contact, else 1)"),
+        mask_mode: str = typer.Option("composite", "--mask-mode",
+                                      help="L_mask: composite (each group's visible alpha) | amodal (each group "
+                                      "rendered alone, its error ignored on the other's mask)"),
         guidance_scale: float = typer.Option(15.0, "--guidance-scale", help="classifier-free guidance scale (SDS)"),
         t_min: float = typer.Option(0.02, "--t-min", help="smallest SDS noise level (fraction of T)"),
         t_max: float = typer.Option(0.98, "--t-max", help="largest SDS noise level (fraction of T)"),
@@ -80,7 +83,7 @@ def register(app: typer.Typer) -> None:
             w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof, relation_depth_prior=relation_depth_prior,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
             tau_start=tau_start, tau_anneal=tau_anneal, contact_object_grad=contact_object_grad,
-            guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
+            mask_mode=mask_mode, guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
             upper_body_prob=upper_body_prob, resolution=resolution, renderer=renderer, seed=seed,
             sdf_every=sdf_every, checkpoint_every=checkpoint_every, resume=resume,
             smplx_dir=None if smplx is None else str(smplx), turntable_frames=turntable_frames,
