@@ -100,7 +100,7 @@ def test_amodal_mask_matches_per_pixel_reference_forward_and_grad():
     gen = torch.Generator().manual_seed(5)
     ah, ao = torch.rand(9, 11, generator=gen).requires_grad_(True), torch.rand(9, 11, generator=gen).requires_grad_(True)
     mh, mo = (torch.rand(9, 11, generator=gen) > 0.5).float(), (torch.rand(9, 11, generator=gen) > 0.6).float()
-    mo[mh > 0] = 0.0  # masks are disjoint, as ingest writes them
+    mo[mh > 0] = 0.0  # disjoint, as a human and an object mask of one image
     ah2, ao2 = ah.detach().clone().requires_grad_(True), ao.detach().clone().requires_grad_(True)
     a, b = recon_mask_amodal(ah, ao, mh, mo), recon_mask_amodal_reference(ah2, ao2, mh, mo)
     torch.testing.assert_close(a, b)

@@ -125,7 +125,7 @@ class OptimizeParams:
     # paper's) — docs/departures.md "Contact moves the body after a contact init"
     contact_object_grad: float | None = None
     # L_mask: "composite" (the paper's: each group's visible alpha in the front render) or "amodal" (each
-    # group rendered alone, its error ignored on the other's mask; docs/departures.md "Occlusion-aware L_mask")
+    # group rendered alone, its error ignored on the other's mask; measured not better: docs/departures.md, session 9)
     mask_mode: str = "composite"
     guidance_scale: float = 15.0
     t_min: float = 0.02
