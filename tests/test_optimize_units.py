@@ -321,7 +321,7 @@ def test_amodal_mask_lets_an_object_cover_the_human_mask_for_free(tiny_ws):
         loop = _loop(ws, weights=only_mask, mask_mode=mode)
         t = loop.targets
         with torch.no_grad():  # the human mask: everything the posed object covers in the front view
-            obj_alpha = loop._render_alone(loop.scene.forward().image_object)
+            obj_alpha = loop._render_alone(loop.scene.forward().rendered_object())
         t.human_mask = (obj_alpha > 0).float()
         t.object_mask = torch.zeros_like(t.human_mask)
         terms, _ = loop.losses(loop.scene.forward(), 0)

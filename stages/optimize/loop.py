@@ -238,8 +238,7 @@ class Optimization:
         t = self.targets
         if self.config.mask_mode == "amodal":
             with self.timer("render"):
-                obj = fwd.object if fwd.image_object is None else fwd.image_object
-                human_alpha, object_alpha = self._render_alone(fwd.human), self._render_alone(obj)
+                human_alpha, object_alpha = self._render_alone(fwd.human), self._render_alone(fwd.rendered_object())
             with self.timer("losses"):
                 return recon_mask_amodal(human_alpha, object_alpha, t.human_mask, t.object_mask)
         with self.timer("losses"):

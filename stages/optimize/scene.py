@@ -46,10 +46,14 @@ class SceneForward:
     log_depth: torch.Tensor | None = None  # () the pose's depth-scale leaf (t and s include it)
     image_object: Gaussians | None = None
 
+    def rendered_object(self) -> Gaussians:
+        """The object Gaussians the renders use: ``image_object`` when set, else ``object``."""
+        return self.object if self.image_object is None else self.image_object
+
     def all_gaussians(self) -> tuple[Gaussians, torch.Tensor]:
-        """Human then object Gaussians (the render's: ``image_object``), and their group ids (N,)
+        """Human then object Gaussians (:meth:`rendered_object`), and their group ids (N,)
         (0 = human, 1 = object)."""
-        obj = self.object if self.image_object is None else self.image_object
+        obj = self.rendered_object()
         groups = torch.cat([torch.zeros(len(self.human), dtype=torch.long),
                             torch.ones(len(obj), dtype=torch.long)]).to(self.human.device)
         return Gaussians.cat([self.human, obj]), groups
