@@ -208,3 +208,12 @@ def validate_parts(parts: list[str] | str, where: str) -> tuple[list[str], list[
 
 
 VOCABULARY_TEXT = ", ".join(PARTS)
+
+
+def contact_parts_of(record: dict) -> list[str]:
+    """The contact parts of a caption.json record: a list (or one comma-separated string) of part names, the
+    literal "none" dropped; [] for a record without them."""
+    contact = (record.get("contact") or []) if isinstance(record, dict) else []
+    if isinstance(contact, str):
+        contact = contact.split(",")
+    return [c.strip() for c in (str(c) for c in contact) if c.strip() and c.strip().lower() != "none"]

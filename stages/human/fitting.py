@@ -119,6 +119,13 @@ class FitConfig:
     # 3 body keypoints, a foot's 3 as 1.5 (they are close together, like the face's)
     foot_weight: float = 0.5
     hand_weight: float = 0.5
+    # hands the caption puts in contact ("left", "right"): after the fit, each one's upper arm flipped in depth
+    # (stages.human.limb_flip) is kept when its elbow moves to the body's front by >= front_min_m and, both
+    # refitted for front_steps, its fit energy is at most (1 + front_margin) x the unflipped one's (0: no flips)
+    front_hands: tuple[str, ...] = ()
+    front_margin: float = 0.1
+    front_min_m: float = 0.03
+    front_steps: int = 60
 
 
 @dataclass
@@ -128,6 +135,7 @@ class FitResult:
     losses: list[dict] = field(default_factory=list)
     reprojection_px: float = float("nan")  # confidence-weighted mean keypoint error after the fit
     family: str = "standing"  # the pose family (POSE_FAMILIES) of the winning start
+    front_flips: list[dict] = field(default_factory=list)  # one record per tried front flip (FitConfig.front_hands)
 
 
 def project(points: torch.Tensor, camera: Camera) -> torch.Tensor:
@@ -292,6 +300,16 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     sagittal = torch.tensor([1.0, -1.0, -1.0])  # axis-angle of a rotation mirrored through the x = 0 plane
     limit_pairs = [(body.joint_index(a), body.joint_index(b), z) for (a, b), z in BACKWARD_LIMIT.items()]
 
+    def state_of(params: BodyParams) -> dict[str, torch.Tensor]:
+        """The optimizer state of (detached) ``params``; the inverse of ``params_of``."""
+        if bounded:
+            unit = ((params.shape - lo) / (hi - lo)).clamp(1e-6, 1 - 1e-6)
+            raw = torch.log(unit / (1 - unit))
+        else:
+            raw = params.shape.clone()
+        return {"go": params.global_orient.clone().requires_grad_(True), "tr": params.transl.clone().requires_grad_(True),
+                "pose": params.pose[fit_rows].clone().requires_grad_(True), "shape": raw.requires_grad_(True)}
+
     def new_state(yaw_offset: float, family: str | None = None) -> dict[str, torch.Tensor]:
         R = axis_angle_to_matrix(torch.tensor([0.0, yaw_offset, 0.0])) @ axis_angle_to_matrix(p0.global_orient)
         pose = p0.pose if family is None or start is not None else family_pose(body, family)
@@ -393,6 +411,35 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     run(best, cfg.steps - n_sil, ("go", "tr", "pose"), with_pose=True, phase="pose")
     run(best, n_sil, ("go", "tr", "pose", "shape"), with_pose=True, with_sil=True, phase="pose+shape+silhouette")
 
+    # a hand in contact: its upper arm in front of the body, when the fit allows it (stages.human.limb_flip).
+    # The flipped arm and the unflipped one are refitted alike and their energies compared; a rejected flip
+    # leaves the fit exactly as it was.
+    flips: list[dict] = []
+    for side in cfg.front_hands if cfg.front_margin > 0 else ():
+        from stages.human.limb_flip import front_flip
+
+        current = params_of(best).detach().clone()
+        flipped = front_flip(body, current, side)
+        if flipped is None or flipped[1] < cfg.front_min_m:
+            flips.append({"side": side, "kept": False, "why": "no flip moves the elbow to the front"})
+            continue
+        energies, n0 = [], len(losses)
+        for tag, start in (("unflipped", current), ("flipped", flipped[0])):
+            st = state_of(start)
+            run(st, cfg.front_steps, ("go", "tr", "pose", "shape"), with_pose=True, with_sil=sil is not None,
+                phase=f"front-{side}-{tag}")
+            with torch.no_grad():
+                energies.append(float(objective(st, True, False, True)[0]))
+        kept = energies[1] <= (1.0 + cfg.front_margin) * energies[0]
+        flips.append({"side": side, "elbow_forward_m": round(flipped[1], 4), "energy": round(energies[0], 6),
+                      "energy_flipped": round(energies[1], 6), "kept": kept})
+        if log is not None:
+            log.info("front flip of the %s arm (elbow %.0f cm forward): energy %.5f vs %.5f, %s", side,
+                     100 * flipped[1], energies[1], energies[0], "kept" if kept else "rejected")
+        del losses[n0: n0 + cfg.front_steps if kept else None]  # losses[-1] stays the returned state's
+        if kept:
+            best = st
+
     def params_now() -> BodyParams:
         return params_of(best)
 
@@ -404,4 +451,4 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     if log is not None:
         log.info("body fit: %d steps, mean keypoint error %.1f px", len(losses), float(err))
     return FitResult(params=final, projected=proj.numpy(), losses=losses, reprojection_px=float(err),
-                     family=best_family)
+                     family=best_family, front_flips=flips)

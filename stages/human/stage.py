@@ -43,6 +43,9 @@ class HumanParams:
     pose_starts: str = "auto"  # pose families crossed with the yaw starts: auto (all) | standing | comma list
     global_steps: int = 25  # per start
     probe_steps: int = 40  # per start
+    # a hand the caption puts in contact may have its upper arm flipped in depth to the body's front for up to
+    # this fraction more fit energy (stages.human.limb_flip); 0 turns the flip off
+    front_margin: float = 0.1
     seed: int = 0
 
 
@@ -210,18 +213,23 @@ def run(ctx: StageContext, p: HumanParams) -> StageResult:
 
         if p.starts < 1 or p.steps < 0 or p.silhouette_steps < 0:
             raise UsageError("--starts must be >= 1 and --steps / --silhouette-steps >= 0")
+        if not 0.0 <= p.front_margin <= 1.0:
+            raise UsageError(f"--front-margin {p.front_margin}: use a fraction in [0, 1] (0 turns the flip off)")
         yaws = FitConfig().yaw_starts
         families = _pose_families(p.pose_starts)
-        hint_text = _caption_text(ctx)
+        caption = _caption(ctx)
+        hint_text = _caption_text(caption)
         cfg = FitConfig(steps=p.steps, silhouette_steps=min(p.silhouette_steps, p.steps), global_steps=p.global_steps,
                         probe_steps=p.probe_steps, yaw_starts=tuple(yaws[i % len(yaws)] for i in range(p.starts)),
-                        families=families, hinted=families_for_caption(hint_text, families))
-        total = len(cfg.families) * len(cfg.yaw_starts) * (cfg.global_steps + cfg.probe_steps) + cfg.steps
+                        families=families, hinted=families_for_caption(hint_text, families),
+                        front_hands=contact_hands(caption), front_margin=p.front_margin)
+        total = (len(cfg.families) * len(cfg.yaw_starts) * (cfg.global_steps + cfg.probe_steps) + cfg.steps
+                 + 2 * cfg.front_steps * len(cfg.front_hands))  # at most: a flip to the front refits twice
         with ctx.task("fitting the body", total=total) as task:
             fit = fit_body(body, camera, kp, mask, cfg, task=task, log=ctx.log)
         params, projected = fit.params, fit.projected
         info.update(reprojection_px=round(fit.reprojection_px, 2), fit_steps=len(fit.losses), pose_family=fit.family,
-                    caption_hints=list(cfg.hinted),
+                    caption_hints=list(cfg.hinted), front_flips=fit.front_flips,
                     final_losses={k: v for k, v in fit.losses[-1].items() if k != "phase"})
     t_fit = time.perf_counter()
 
@@ -285,20 +293,32 @@ def _pose_families(spec: str) -> tuple[str, ...]:
     return names
 
 
-def _caption_text(ctx: StageContext) -> str:
-    """caption.json's description + contact parts when caption ran (a hint for the pose families), else ""."""
+def _caption(ctx: StageContext) -> dict:
+    """caption.json when caption ran and it is readable, else {} (the caption stage owns that file's errors;
+    the fit only loses its hints)."""
     path = ctx.ws / "caption.json"
     if not path.is_file():
-        return ""
+        return {}
     try:
         cap = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError, OSError):
-        return ""  # the caption stage owns that file's errors; the fit only loses a hint
-    if not isinstance(cap, dict):
-        return ""
-    contact = cap.get("contact") or []
-    parts = " ".join(str(c) for c in contact) if isinstance(contact, list) else str(contact)
-    return f"{cap.get('description') or ''} {cap.get('holistic') or ''} {parts}"
+        return {}
+    return cap if isinstance(cap, dict) else {}
+
+
+def _caption_text(cap: dict) -> str:
+    """The caption's description + holistic sentence + contact parts (a hint for the pose families)."""
+    from stages.caption.parsing import contact_parts_of
+
+    return f"{cap.get('description') or ''} {cap.get('holistic') or ''} {' '.join(contact_parts_of(cap))}"
+
+
+def contact_hands(cap: dict) -> tuple[str, ...]:
+    """The sides ("left", "right") whose hand is among the caption's contact parts."""
+    from stages.caption.parsing import contact_parts_of
+
+    parts = {p.lower() for p in contact_parts_of(cap)}
+    return tuple(side for side in ("left", "right") if f"{side} hand" in parts)
 
 
 def _project_fitted(body, params, camera) -> np.ndarray:
@@ -310,7 +330,7 @@ def _project_fitted(body, params, camera) -> np.ndarray:
 
 STAGE = Stage(
     name="init-human",
-    version="5",  # 5: fits COCO-WholeBody feet + hands when given; keypoints.json has 65 rows (4: BACKWARD_LIMIT 0.1)
+    version="6",  # 6: a contact hand's upper arm may flip to the body's front (5: COCO-WholeBody feet + hands)
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json",),  # its text hints at the pose family (sitting, a raised leg, ...)
     outputs=OUTPUTS,

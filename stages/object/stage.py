@@ -99,14 +99,12 @@ def _caption(ctx: StageContext) -> tuple[str | None, list[str], str | None]:
     """(object word, contact parts, holistic description) from caption.json (None / [] when absent)."""
     if not ctx.has("caption.json"):
         return None, [], None
+    from stages.caption.parsing import contact_parts_of
+
     cap = ctx.read_json("caption.json")
     obj = cap.get("object") if isinstance(cap, dict) else None
     holistic = cap.get("holistic") if isinstance(cap, dict) else None
-    contact = cap.get("contact", []) if isinstance(cap, dict) else []
-    if isinstance(contact, str):
-        contact = [c.strip() for c in contact.split(",")]
-    contact = [c for c in contact if c and c.lower() != "none"]
-    return obj, contact, holistic if isinstance(holistic, str) else None
+    return obj, contact_parts_of(cap), holistic if isinstance(holistic, str) else None
 
 
 # ---- mask -----------------------------------------------------------------------------------

@@ -40,6 +40,10 @@ def register(app: typer.Typer) -> None:
         pose_starts: str = typer.Option("auto", "--pose-starts", help="pose families tried at every yaw start: auto "
                                         "(standing, sitting, right/left_leg_raised, arms_forward, forearms_forward; "
                                         "caption.json's text favours matching ones) or a comma list"),
+        front_margin: float = typer.Option(0.1, "--front-margin", help="a hand caption.json puts in contact may have "
+                                           "its upper arm flipped in depth to the body's front (monocular keypoints "
+                                           "cannot tell the two apart) for up to this fraction more fit energy; "
+                                           "0 turns the flip off"),
         backend: str = typer.Option("auto", "--backend", help="auto|fit|import (auto: import with --smplx-params "
                                                               "or --body-params)"),
         seed: int = typer.Option(0, "--seed", help="random seed (anchor sampling)"),
@@ -55,5 +59,5 @@ def register(app: typer.Typer) -> None:
                              body_params=as_path(body_params), gaussians=as_path(gaussians),
                              smplx_dir=None if d is None else str(d), body_model=body_model, n_gaussians=n_gaussians,
                              steps=steps, silhouette_steps=silhouette_steps, starts=starts, pose_starts=pose_starts,
-                             seed=seed)
+                             front_margin=front_margin, seed=seed)
         run_stage(STAGE, ws, params, force=force, dry_run=dry_run, device=device_choice(device))
