@@ -13,6 +13,8 @@ from stages.core.geometry.sdf import (
     SurfaceSamples,
     VoxelSDF,
     exact_sdf,
+    sample_winding_number,
+    sample_winding_number_reference,
     sdf_from_samples,
     trilinear_reference,
 )
@@ -146,3 +148,52 @@ def test_deforming_sdf_region_matches_full_grid_and_skips_disjoint_boxes():
     moved = hv + torch.tensor([0.05, 0.0, 0.0])  # rebuilt for a new pose
     assert (human.build(moved, lo, hi).query(q) - ((q - torch.tensor([0.05, 0, 0])).norm(dim=1) - 0.3)).abs().max() < 0.02
     assert human.build(hv, torch.tensor([2.0, 2.0, 2.0]), torch.tensor([3.0, 3.0, 3.0])) is None
+
+
+def test_sample_winding_number_matches_reference_and_tells_inside_from_outside():
+    v, f = _mesh(trimesh.creation.icosphere(subdivisions=3, radius=0.3))
+    v = v + torch.tensor([0.1, -0.2, 3.0])  # camera-frame distances: float32 needs the re-centring
+    samples = SurfaceSamples.draw(v, f, 20000, _gen(1))
+    pts, nrm = samples.points_normals(v, f)
+    area = samples.area_each(v, f)
+    q = torch.tensor([0.1, -0.2, 3.0]) + 0.6 * (torch.rand(600, 3, generator=_gen(2)) - 0.5)
+    r = (q - torch.tensor([0.1, -0.2, 3.0])).norm(dim=1)
+    far = (r - 0.3).abs() > 0.03  # a few sample spacings (~0.4 cm) off the surface
+    w, ref = sample_winding_number(q, pts, nrm, area), sample_winding_number_reference(q, pts, nrm, area)
+    assert float((w.double() - ref)[far].abs().max()) < 1e-4
+    assert torch.equal(w[far] > 0.5, r[far] < 0.3)
+    assert float((w[r < 0.2] - 1.0).abs().max()) < 0.05 and float(w[r > 0.4].abs().max()) < 0.05
+
+
+@pytest.fixture(scope="module")
+def held_box():
+    """A synthetic person holding a box in the right hand (stages.synth), the body posed, points on the box."""
+    from fixtures_human import anny
+    from stages.core.geometry.sampling import sample_surface
+    from stages.synth.scene import generate_scene
+
+    body = anny()
+    s = generate_scene("hold-right-hand", seed=0, size=64)
+    with torch.no_grad():
+        verts = body.forward(s.body_params).vertices
+    box = torch.tensor(sample_surface(s.object_mesh, n=5000, seed=0)[0], dtype=torch.float32)
+    return body, verts, box
+
+
+def test_fingers_do_not_make_a_held_box_deep_inside_the_body(held_box):
+    """The k-NN normal vote alone put up to 12 % of the box 'inside' the body, up to 14 cm deep, for some sample
+    draws (the curled fingers' nearest samples face away from the box's far side): optimize then threw the box
+    30 cm behind the hand.  The winding-number check leaves only contact-depth penetrations."""
+    body, verts, box = held_box
+    worst_old = 0.0
+    for seed in range(1, 9):
+        b = DeformingSDF(verts, body.faces, resolution=32, generator=_gen(seed))
+        pts, nrm = b.samples.points_normals(verts, body.faces)
+        old = sdf_from_samples(box, pts, nrm)
+        new = sdf_from_samples(box, pts, nrm, winding=(pts, nrm, b.samples.area_each(verts, body.faces)))
+        worst_old = max(worst_old, float((-old).clamp_min(0).max()))
+        assert int((new < 0).sum()) <= 10 and float((-new).clamp_min(0).max()) < 0.02
+        assert torch.equal(new.abs(), old.abs())  # only signs change
+        grid = b.build(verts, *object_box(box))
+        assert float((-grid.query(box)).clamp_min(0).max()) < 0.02  # the optimizer's grid too
+    assert worst_old > 0.1  # the draws include the failure the check is for

@@ -66,7 +66,8 @@ class DeformingSDF:
         near = ((pts >= lo - reach) & (pts <= hi + reach)).all(dim=1)
         if int(near.sum()) < 4:
             return None
-        return VoxelSDF.from_samples(pts[near], nrm[near], lo, hi, self.resolution)
+        return VoxelSDF.from_samples(pts[near], nrm[near], lo, hi, self.resolution,
+                                     winding=(pts, nrm, self.samples.area_each(v, self.faces)))
 
 
 @dataclass

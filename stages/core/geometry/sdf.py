@@ -5,14 +5,15 @@ Sign convention: negative inside, positive outside, metres.
 Fast path (used by the optimizer): the SDF on a regular grid is computed from fixed surface
 samples (face ids + barycentrics, re-posed with the mesh): the unsigned distance is the distance
 to the nearest sample and the sign comes from the k nearest samples' face normals
-(inverse-distance-weighted vote of ``(q - p) · n``); the k-NN search is scipy's cKDTree on CPU
+(inverse-distance-weighted vote of ``(q - p) · n``), checked far from the surface by the samples'
+winding number (:func:`sample_winding_number`) where the vote says inside; the k-NN search is scipy's cKDTree on CPU
 and a chunked torch ``cdist`` on CUDA (the same neighbours).  The grid is built without autograd;
 queries interpolate it trilinearly (``grid_sample``, ``align_corners=True``) and are
 differentiable w.r.t. the query points (Jiang et al. 2020: the SDF of one body is sampled at the
 other's points).
 
 Slow references (tests compare against them): :func:`exact_sdf` (brute-force point-triangle
-distance + generalized winding number sign) and :func:`trilinear_reference` (hand-written
+distance + generalized winding number sign), :func:`sample_winding_number_reference` and :func:`trilinear_reference` (hand-written
 trilinear interpolation instead of ``grid_sample``).
 """
 
@@ -50,6 +51,12 @@ class SurfaceSamples:
         bary = torch.stack([1 - su, su * (1 - r[:, 1]), su * r[:, 1]], dim=1)
         return SurfaceSamples(faces_idx=cand[pick], bary=bary)
 
+    def area_each(self, vertices: torch.Tensor, faces: torch.Tensor) -> float:
+        """The mesh area (m²) each sample stands for (the samples are area-uniform over the whole mesh)."""
+        tri = vertices.detach()[faces]
+        area = 0.5 * float(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=1).sum())
+        return area / max(1, self.faces_idx.shape[0])
+
     def points_normals(self, vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Samples on the (posed) mesh: points (S, 3), unit face normals (S, 3)."""
         tri = vertices[faces[self.faces_idx]]  # (S, 3, 3)
@@ -59,12 +66,18 @@ class SurfaceSamples:
 
 
 def sdf_from_samples(query: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, k: int = 8,
-                     method: str = "auto") -> torch.Tensor:
+                     method: str = "auto", winding: tuple[torch.Tensor, torch.Tensor, float] | None = None) -> torch.Tensor:
     """Approximate SDF (Q,) at ``query`` (Q, 3) from surface samples ``points``/``normals`` (S, 3).
 
     ``method``: "kdtree" (scipy cKDTree k-NN, fast on CPU), "brute" (chunked torch cdist, the
     reference and the CUDA path) or "auto" (kdtree on CPU, brute on CUDA).  Both give the same
     k nearest samples, hence the same values.
+
+    ``winding``: (points (N, 3), unit normals (N, 3), area per sample in m²) — area-uniform samples of the
+    *whole* closed mesh.  A query the vote puts inside, farther from the nearest sample than two sample
+    spacings, then stays inside only if the samples' winding number (:func:`sample_winding_number`) is
+    above 1/2.  Far from the surface the k nearest samples of a thin curled part can all face away from an
+    outside point: a hand's fingers made 5 % of a held box "inside" the body, up to 11 cm deep.
     """
     q, p, n = query.detach().float(), points.detach().float(), normals.detach().float()
     k = min(k, p.shape[0])
@@ -77,8 +90,42 @@ def sdf_from_samples(query: torch.Tensor, points: torch.Tensor, normals: torch.T
     else:
         raise ValueError(f"unknown SDF method {method!r} (auto, kdtree, brute)")
     side = ((q[:, None, :] - p[idx]) * n[idx]).sum(-1)  # (Q, k) signed offsets along the normals
-    vote = (side / d.clamp_min(1e-6)).sum(1)
-    return torch.where(vote < 0, -d[:, 0], d[:, 0])
+    inside = (side / d.clamp_min(1e-6)).sum(1) < 0
+    if winding is not None:
+        wp, wn, area = winding
+        far = inside & (d[:, 0] > 2.0 * area**0.5)
+        if far.any():
+            inside[far] = sample_winding_number(q[far], wp.detach().float(), wn.detach().float(), area) > 0.5
+    return torch.where(inside, -d[:, 0], d[:, 0])
+
+
+def sample_winding_number(query: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, area: float) -> torch.Tensor:
+    """Winding number (Q,) at ``query`` (Q, 3) of a closed surface given by area-uniform samples (N, 3) with
+    outward unit normals, ``area`` m² each (Barill et al. 2018, the dipole sum without its far-field tree):
+    Σ area (p - q)·n / (4π |p - q|³) — about 1 inside, 0 outside, accurate a few sample spacings away.
+
+    Fast path: both dot products as matrix products, about the queries' centre (float32 keeps its digits
+    there); :func:`sample_winding_number_reference` is the direct sum."""
+    if query.shape[0] == 0:
+        return query.new_zeros(0)
+    o = query.mean(0)
+    q, p = query - o, points - o
+    pn, pp = (p * normals).sum(1), (p * p).sum(1)  # (N,)
+    out = []
+    step = max(1, _CHUNK_PAIRS // max(1, points.shape[0]))
+    for i in range(0, q.shape[0], step):
+        qi = q[i:i + step]
+        d2 = (pp[None] + (qi * qi).sum(1, keepdim=True) - 2.0 * qi @ p.T).clamp_min(1e-12)  # (q, N)
+        dot = pn[None] - qi @ normals.T  # (p - q) · n
+        out.append((dot * d2.rsqrt() / d2).sum(1) * (area / (4.0 * torch.pi)))
+    return torch.cat(out)
+
+
+def sample_winding_number_reference(query: torch.Tensor, points: torch.Tensor, normals: torch.Tensor,
+                                    area: float) -> torch.Tensor:
+    """Slow reference of :func:`sample_winding_number`: the direct sum over (Q, N, 3) offsets, in float64."""
+    r = points.double()[None] - query.double()[:, None, :]
+    return ((r * normals.double()[None]).sum(-1) / r.norm(dim=-1).clamp_min(1e-6) ** 3).sum(1) * (area / (4.0 * torch.pi))
 
 
 def _knn_brute(q: torch.Tensor, p: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -145,11 +192,12 @@ class VoxelSDF:
 
     @staticmethod
     def from_samples(points: torch.Tensor, normals: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
-                     resolution: int = 32, k: int = 8, method: str = "auto") -> "VoxelSDF":
+                     resolution: int = 32, k: int = 8, method: str = "auto",
+                     winding: tuple[torch.Tensor, torch.Tensor, float] | None = None) -> "VoxelSDF":
         """Grid SDF over [lo, hi] from surface samples (see :func:`sdf_from_samples`)."""
         lo, hi = lo.detach().float(), hi.detach().float()
         pts = VoxelSDF.grid_points(lo, hi, resolution).to(points.device)
-        vals = sdf_from_samples(pts.view(-1, 3), points, normals, k=k, method=method)
+        vals = sdf_from_samples(pts.view(-1, 3), points, normals, k=k, method=method, winding=winding)
         return VoxelSDF(grid=vals.view(resolution, resolution, resolution), lo=lo.to(points.device),
                         hi=hi.to(points.device))
 
@@ -164,8 +212,10 @@ class VoxelSDF:
             vlo, vhi = v.min(0).values, v.max(0).values
             pad = padding * float((vhi - vlo).norm())
             lo, hi = vlo - pad, vhi + pad
-        pts, nrm = SurfaceSamples.draw(v, faces, n_samples, generator).points_normals(v, faces)
-        return VoxelSDF.from_samples(pts, nrm, lo, hi, resolution, method=method)
+        samples = SurfaceSamples.draw(v, faces, n_samples, generator)
+        pts, nrm = samples.points_normals(v, faces)
+        return VoxelSDF.from_samples(pts, nrm, lo, hi, resolution, method=method,
+                                     winding=(pts, nrm, samples.area_each(v, faces)))
 
 
 # ---- slow references ------------------------------------------------------------------------
