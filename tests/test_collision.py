@@ -169,6 +169,7 @@ def test_sample_winding_number_matches_reference_and_tells_inside_from_outside()
 def held_box():
     """A synthetic person holding a box in the right hand (stages.synth), the body posed, points on the box."""
     from fixtures_human import anny
+
     from stages.core.geometry.sampling import sample_surface
     from stages.synth.scene import generate_scene
 
