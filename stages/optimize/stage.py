@@ -613,8 +613,9 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
 STAGE = Stage(
     name="optimize",
     # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad;
-    # 11: relations measured against init-human's fit; 12: the gaze's dead zone 15 deg (LOOK_TOL_DEG)
-    version="12",
+    # 11: relations measured against init-human's fit; 12: the gaze's dead zone 15 deg (LOOK_TOL_DEG);
+    # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf)
+    version="13",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
