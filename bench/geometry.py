@@ -7,7 +7,8 @@ query points around it; a point cloud pair of 40k x 10k (the optimizer's contact
     .venv/bin/python bench/geometry.py --repeats 3 --quick
 
 Rows: nearest_distance to a point cloud (kdtree vs brute cdist), to a mesh (kdtree vs brute
-all-pairs), with backward; winding number (AABB prefilter vs none); Chamfer 10k; the contact
+all-pairs), with backward; winding number (AABB prefilter vs none); the collision SDF's sample winding
+number (matmul vs direct sum); Chamfer 10k; the contact
 shift on a 10k-vertex plate.  With --device cuda the brute paths also run on the GPU.
 """
 
@@ -88,6 +89,17 @@ def main() -> None:
     row("winding_number (no prefilter, ref)", "10k pts x 5k faces", lambda: winding_number(wq, small, prefilter=False), 1)
     row("winding_number_numpy (prefilter; inside_mask)", "10k pts x 5k faces",
         lambda: winding_number_numpy(wq, small, prefilter=True))
+    from stages.core.geometry.sdf import SurfaceSamples, sample_winding_number, sample_winding_number_reference
+
+    bv, bf = torch.tensor(big.vertices, dtype=torch.float32), torch.tensor(big.faces)
+    smp = SurfaceSamples.draw(bv, bf, 40000, torch.Generator().manual_seed(0))
+    sp, sn = smp.points_normals(bv, bf)
+    sq = torch.tensor(rng.uniform(-0.4, 0.4, size=(2000, 3)), dtype=torch.float32)
+    area = smp.area_each(bv, bf)
+    row("sample_winding_number (matmul; collision SDF)", "2k pts x 40k samples",
+        lambda: sample_winding_number(sq.to(a.device), sp.to(a.device), sn.to(a.device), area))
+    row("sample_winding_number_reference (direct, f64)", "2k pts x 40k samples",
+        lambda: sample_winding_number_reference(sq, sp, sn, area), 1)
     row("closest_on_mesh max_distance=5cm (contact)", "10k pts x 82k faces",
         lambda: closest_on_mesh(q.detach().numpy(), big, max_distance=0.05))
     other = blob(4, seed=1)
