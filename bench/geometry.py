@@ -55,6 +55,7 @@ def main() -> None:
         winding_number,
         winding_number_numpy,
     )
+    from stages.core.geometry.sdf import SurfaceSamples, sample_winding_number, sample_winding_number_reference
     from stages.mesh.contact_shift import contact_consistent_shift
 
     ap = argparse.ArgumentParser()
@@ -89,8 +90,6 @@ def main() -> None:
     row("winding_number (no prefilter, ref)", "10k pts x 5k faces", lambda: winding_number(wq, small, prefilter=False), 1)
     row("winding_number_numpy (prefilter; inside_mask)", "10k pts x 5k faces",
         lambda: winding_number_numpy(wq, small, prefilter=True))
-    from stages.core.geometry.sdf import SurfaceSamples, sample_winding_number, sample_winding_number_reference
-
     bv, bf = torch.tensor(big.vertices, dtype=torch.float32), torch.tensor(big.faces)
     smp = SurfaceSamples.draw(bv, bf, 40000, torch.Generator().manual_seed(0))
     sp, sn = smp.points_normals(bv, bf)
