@@ -55,7 +55,11 @@ def main() -> None:
         winding_number,
         winding_number_numpy,
     )
-    from stages.core.geometry.sdf import SurfaceSamples, sample_winding_number, sample_winding_number_reference
+    from stages.core.geometry.sdf import (
+        SurfaceSamples,
+        sample_winding_number,
+        sample_winding_number_reference,
+    )
     from stages.mesh.contact_shift import contact_consistent_shift
 
     ap = argparse.ArgumentParser()
