@@ -2,10 +2,10 @@
 
 A monocular keypoint fit cannot tell an upper arm swung toward the camera from one swung away: the elbow
 may sit at either of the two points of its camera ray that lie at the upper arm's length from the shoulder.
-The fit's two minima have nearly the same energy (on the synthetic benchmark's "carry a box with both
-hands" scenes they differ by 6-8 %), and the fit lands in the backward one as often as not.  An arm that
-holds the object is then 12-19 cm too far back, and the object placed at that hand with it
-(docs/departures.md, "Held hands in front").
+The fit's two minima have nearly the same energy (1-8 % apart on the synthetic "carry a box with both
+hands" scenes), and the fit can land in the backward one: 2 of the 24 benchmark + held-out scenes' holding
+arms did, their wrists 19 and 26 cm too far back, and the object placed at those hands with them
+(docs/departures.md, "Held hands in front; phantom insides in the collision SDF").
 
 :func:`front_flip` builds the flipped arm (camera frame, the camera at the origin):
   - the elbow E moves to the other point E' of its ray at |E - S| from the shoulder S;
