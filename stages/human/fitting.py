@@ -279,12 +279,17 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
     hinges = _hinge_axes(body)
     row_of = {int(r): i for i, r in enumerate(fit_rows)}
     bounded = body.shape_bounds is not None
-    if bounded:
-        lo, hi = body.shape_bounds
-        unit = ((p0.shape - lo) / (hi - lo)).clamp(1e-3, 1 - 1e-3)
-        shape_raw0 = torch.log(unit / (1 - unit))
-    else:
-        shape_raw0 = p0.shape.clone()
+    lo, hi = body.shape_bounds if bounded else (None, None)
+
+    def raw_shape(shape: torch.Tensor, eps: float) -> torch.Tensor:
+        """The optimizer's unbounded variable for ``shape`` (S,): the logit of its place between the bounds,
+        clamped to [eps, 1 - eps] (the shape itself for a model without bounds); ``params_of`` inverts it."""
+        if not bounded:
+            return shape.clone()
+        unit = ((shape - lo) / (hi - lo)).clamp(eps, 1 - eps)
+        return torch.log(unit / (1 - unit))
+
+    shape_raw0 = raw_shape(p0.shape, 1e-3)
 
     up0 = axis_angle_to_matrix(p0.global_orient)[:, 1]
     sil = None
@@ -302,13 +307,9 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
 
     def state_of(params: BodyParams) -> dict[str, torch.Tensor]:
         """The optimizer state of (detached) ``params``; the inverse of ``params_of``."""
-        if bounded:
-            unit = ((params.shape - lo) / (hi - lo)).clamp(1e-6, 1 - 1e-6)
-            raw = torch.log(unit / (1 - unit))
-        else:
-            raw = params.shape.clone()
         return {"go": params.global_orient.clone().requires_grad_(True), "tr": params.transl.clone().requires_grad_(True),
-                "pose": params.pose[fit_rows].clone().requires_grad_(True), "shape": raw.requires_grad_(True)}
+                "pose": params.pose[fit_rows].clone().requires_grad_(True),
+                "shape": raw_shape(params.shape, 1e-6).requires_grad_(True)}
 
     def new_state(yaw_offset: float, family: str | None = None) -> dict[str, torch.Tensor]:
         R = axis_angle_to_matrix(torch.tensor([0.0, yaw_offset, 0.0])) @ axis_angle_to_matrix(p0.global_orient)
@@ -370,6 +371,11 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
         rec["total"] = float(total.detach())
         return total, rec
 
+    def energy(st) -> float:
+        """The fit energy that compares states (starts, front flips): pose priors and silhouette included."""
+        with torch.no_grad():
+            return float(objective(st, True, False, True)[0])
+
     losses: list[dict] = []
 
     def run(st, n_steps: int, names: tuple[str, ...], with_pose: bool, with_sil: bool = False, phase: str = ""):
@@ -398,8 +404,7 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
             st = new_state(off, family)
             run(st, cfg.global_steps, ("go", "tr"), with_pose=False, phase=f"start{k}-global")
             run(st, cfg.probe_steps, ("go", "tr", "pose"), with_pose=True, phase=f"start{k}-pose")
-            with torch.no_grad():  # the silhouette helps tell the yaw's sign apart
-                loss = float(objective(st, True, False, True)[0])
+            loss = energy(st)  # the silhouette helps tell the yaw's sign apart
             if log is not None:
                 log.debug("start %d (%s, yaw %+.2f): energy %.4f", k, family, off, loss)
             if family != "standing" and family not in cfg.hinted:
@@ -428,8 +433,7 @@ def fit_body(body: BodyModel, camera: Camera, keypoints: np.ndarray, mask: np.nd
             st = state_of(start)
             run(st, cfg.front_steps, ("go", "tr", "pose", "shape"), with_pose=True, with_sil=sil is not None,
                 phase=f"front-{side}-{tag}")
-            with torch.no_grad():
-                energies.append(float(objective(st, True, False, True)[0]))
+            energies.append(energy(st))
         kept = energies[1] <= (1.0 + cfg.front_margin) * energies[0]
         flips.append({"side": side, "elbow_forward_m": round(flipped[1], 4), "energy": round(energies[0], 6),
                       "energy_flipped": round(energies[1], 6), "kept": kept})
