@@ -42,8 +42,9 @@ from stages.synth.textures import SKIN_TONES, Texture, random_texture
 
 FOV_DEG = 50.0
 # bumped when the files a scene writes change for the same (scenario, seed, size); gt/scene.json records it
-# and `tehor demo` regenerates a scene written by another version (2: keypoints.json has the 65 WHOLEBODY rows)
-GENERATOR_VERSION = 2
+# and `tehor demo` regenerates a scene written by another version (2: keypoints.json has the 65 WHOLEBODY rows;
+# 3: the people are adults by Anny's age calibration)
+GENERATOR_VERSION = 3
 CONTACT_THRESH = 0.05  # m, the paper's contact definition (section 4.2)
 
 
@@ -113,9 +114,14 @@ def _human_texture(body, rest_vertices: np.ndarray, rng: np.random.Generator) ->
 
 
 def _phenotype(rng: np.random.Generator) -> np.ndarray:
-    """Anny shape (gender, age, muscle, weight, height, proportions): adults of varied build."""
-    return np.array([rng.uniform(0, 1), rng.uniform(0.45, 0.65), rng.uniform(0.3, 0.7), rng.uniform(0.3, 0.7),
-                     rng.uniform(0.3, 0.8), rng.uniform(0.35, 0.65)], dtype=np.float32)
+    """Anny shape (gender, age, muscle, weight, height, proportions): adults of varied build.
+
+    Ages 0.77-0.83 are 18-64 years in Anny's calibration; heights 0.22-0.52 are centred on its calibrated
+    adult mean (``ADULT_SHAPE``), about 1.5-1.9 m over the genders.  Until generator version 3 the ages
+    were 0.45-0.65 (11-16 years) and heights 0.3-0.8 (docs/departures.md, session 11).
+    """
+    return np.array([rng.uniform(0, 1), rng.uniform(0.77, 0.83), rng.uniform(0.3, 0.7), rng.uniform(0.3, 0.7),
+                     rng.uniform(0.22, 0.52), rng.uniform(0.35, 0.65)], dtype=np.float32)
 
 
 def pose_body(body, scenario: Scenario, shape: np.ndarray):

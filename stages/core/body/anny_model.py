@@ -23,6 +23,14 @@ ANNY_TO_BODY = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
 
 PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
 
+# The average adult in Anny's own calibration (anny/data/shape_calibration/{boys,girls}.pth), the body
+# every fit starts from and is pulled back to.  Anny's age is not linear in years: 0.415 = 11, 0.67 = 16,
+# 0.77 = 18, 0.83 = 64 years, so the middle value 0.5 is a 13-year-old; 0.8 is about 41.  Height: the mean
+# of the calibrated height distributions at their last (adult) anchor, 0.391 (boys) and 0.347 (girls).
+# Gender, muscle, weight and proportions stay at the middle of their range.  This body is 1.69 m tall;
+# all-0.5 (the default until session 11) is 1.63 m with a 13-year-old's proportions (docs/departures.md).
+ADULT_SHAPE = (0.5, 0.8, 0.5, 0.5, 0.37, 0.5)
+
 JOINT_ALIASES = {
     "pelvis": "root", "spine": "spine03", "spine1": "spine04", "spine2": "spine03", "spine3": "spine01",
     "neck": "neck01", "head": "head",
@@ -81,7 +89,7 @@ class AnnyBody(BodyModel):
         self.bone_parents = [int(p) for p in m.bone_parents]
         self.skin_weights = m.vertex_bone_weights.float().contiguous()
         self.skin_indices = m.vertex_bone_indices.long().contiguous()
-        self.default_shape = torch.full((self.shape_dim,), 0.5)
+        self.default_shape = torch.tensor(ADULT_SHAPE)
         self._C = ANNY_TO_BODY.clone()
         self._C4 = rigid(self._C, torch.zeros(3))
         self.joint_aliases = dict(JOINT_ALIASES)
