@@ -182,7 +182,7 @@ def held_box():
 
 
 def test_fingers_do_not_make_a_held_box_deep_inside_the_body(held_box):
-    """The k-NN normal vote alone put up to 12 % of the box 'inside' the body, up to 14 cm deep, for some sample
+    """The k-NN normal vote alone put up to 12 % of the box "inside" the body, up to 14 cm deep (generator v2), for some sample
     draws (the curled fingers' nearest samples face away from the box's far side): optimize then threw the box
     30 cm behind the hand.  The winding-number check leaves only contact-depth penetrations."""
     body, verts, box = held_box
@@ -197,4 +197,6 @@ def test_fingers_do_not_make_a_held_box_deep_inside_the_body(held_box):
         assert torch.equal(new.abs(), old.abs())  # only signs change
         grid = b.build(verts, *object_box(box))
         assert float((-grid.query(box)).clamp_min(0).max()) < 0.02  # the optimizer's grid too
-    assert worst_old > 0.1  # the draws include the failure the check is for
+    # the draws include the failure the check is for: phantom insides far deeper than a grasp's 2 cm (with
+    # generator v2's teenage body they reached 14 cm; with v3's adult, 4.7 cm)
+    assert worst_old > 0.04

@@ -267,12 +267,15 @@ def test_object_depth_has_its_own_rate(tiny_ws):
 def test_object_depth_moves_in_proportion_to_weak_gradients(tiny_ws):
     """The object_depth group's Adam eps (OptimConfig.object_depth_eps): a weak pull (gradient 3e-4, like
     contact's) moves log_depth several times less than a strong one; with Adam's default eps both would
-    move at the full rate."""
+    move at the full rate.  Contact and collision are off: they pull log_depth too, and the pull must be the
+    only gradient on it (the image terms cannot see it)."""
     from stages.optimize.loop import OptimConfig
+    from stages.optimize.losses import LossWeights
 
     def moved(weight: float, eps: float) -> float:
         pull = {"pull": lambda lp, fwd, step: weight * (fwd.log_depth - 0.5) ** 2}
-        loop = _loop(ws, lr_object_depth=1e-2, object_depth_eps=eps, extra_terms=pull)
+        loop = _loop(ws, lr_object_depth=1e-2, object_depth_eps=eps, extra_terms=pull,
+                     weights=LossWeights(contact=0.0, collision=0.0))
         for _ in range(3):
             loop.step()
         return float(loop.scene.pose.log_depth)
