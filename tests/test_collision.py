@@ -182,9 +182,9 @@ def held_box():
 
 
 def test_fingers_do_not_make_a_held_box_deep_inside_the_body(held_box):
-    """The k-NN normal vote alone put up to 12 % of the box "inside" the body, up to 14 cm deep (generator v2), for some sample
-    draws (the curled fingers' nearest samples face away from the box's far side): optimize then threw the box
-    30 cm behind the hand.  The winding-number check leaves only contact-depth penetrations."""
+    """The k-NN normal vote alone put up to 12 % of the box 'inside' the body, up to 14 cm deep (generator v2),
+    for some sample draws (the curled fingers' nearest samples face away from the box's far side): optimize
+    then threw the box 30 cm behind the hand.  The winding-number check leaves only contact-depth penetrations."""
     body, verts, box = held_box
     worst_old = 0.0
     for seed in range(1, 9):

@@ -330,7 +330,9 @@ def _project_fitted(body, params, camera) -> np.ndarray:
 
 STAGE = Stage(
     name="init-human",
-    version="7",  # 7: the fit starts from and is pulled to the average adult (anny ADULT_SHAPE); 6: a contact hand's upper arm may flip to the body's front (5: COCO-WholeBody feet + hands)
+    # 7: the fit starts from, and is pulled to, the average adult (anny_model.ADULT_SHAPE); 6: a contact hand's
+    # upper arm may flip to the body's front; 5: COCO-WholeBody feet + hands
+    version="7",
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json",),  # its text hints at the pose family (sitting, a raised leg, ...)
     outputs=OUTPUTS,
