@@ -99,8 +99,9 @@ def main() -> None:
     sp, sn = smp.points_normals(bv, bf)
     sq = torch.tensor(rng.uniform(-0.4, 0.4, size=(2000, 3)), dtype=torch.float32)
     area = smp.area_each(bv, bf)
+    dq, dp, dn = sq.to(a.device), sp.to(a.device), sn.to(a.device)  # copied once, outside the timed call
     row("sample_winding_number (matmul; collision SDF)", "2k pts x 40k samples",
-        lambda: sample_winding_number(sq.to(a.device), sp.to(a.device), sn.to(a.device), area))
+        lambda: sample_winding_number(dq, dp, dn, area))
     row("sample_winding_number_reference (direct, f64)", "2k pts x 40k samples",
         lambda: sample_winding_number_reference(sq, sp, sn, area), 1)
     row("closest_on_mesh max_distance=5cm (contact)", "10k pts x 82k faces",

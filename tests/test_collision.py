@@ -174,7 +174,7 @@ def held_box():
     from stages.synth.scene import generate_scene
 
     body = anny()
-    s = generate_scene("hold-right-hand", seed=0, size=64)
+    s = generate_scene("hold-right-hand", seed=2, size=64)  # a scene whose sample draws show the phantoms
     with torch.no_grad():
         verts = body.forward(s.body_params).vertices
     box = torch.tensor(sample_surface(s.object_mesh, n=5000, seed=0)[0], dtype=torch.float32)
@@ -182,7 +182,7 @@ def held_box():
 
 
 def test_fingers_do_not_make_a_held_box_deep_inside_the_body(held_box):
-    """The k-NN normal vote alone put up to 12 % of the box 'inside' the body, up to 14 cm deep (generator v2),
+    """The k-NN normal vote alone put up to 12 % of the box 'inside' the body, up to 14-16 cm deep,
     for some sample draws (the curled fingers' nearest samples face away from the box's far side): optimize
     then threw the box 30 cm behind the hand.  The winding-number check leaves only contact-depth penetrations."""
     body, verts, box = held_box
@@ -197,6 +197,4 @@ def test_fingers_do_not_make_a_held_box_deep_inside_the_body(held_box):
         assert torch.equal(new.abs(), old.abs())  # only signs change
         grid = b.build(verts, *object_box(box))
         assert float((-grid.query(box)).clamp_min(0).max()) < 0.02  # the optimizer's grid too
-    # the draws include the failure the check is for: phantom insides far deeper than a grasp's 2 cm (with
-    # generator v2's teenage body they reached 14 cm; with v3's adult, 4.7 cm)
-    assert worst_old > 0.04
+    assert worst_old > 0.1  # the draws include the failure the check is for (16 cm on this scene)
