@@ -195,6 +195,26 @@ def test_scene_gt_is_consistent(small_scene, body):
     assert cap["contact"] == ["right hand"] and cap["object"] in cap["description"]
 
 
+def test_masks_lie_on_the_mesh_silhouettes(small_scene):
+    """The rendered edges are crisp: the masks (alpha > 0.5) fill the meshes' silhouettes and reach no further
+    (generator v3's splats drew edges about 1 px outside the mesh: 4-8 % of a body's mask, 8-23 % of a box's)."""
+    import cv2
+
+    from stages.object.raster import silhouette
+
+    scene, _ = small_scene
+    K, h, w = scene.camera.K.numpy(), *scene.object_mask.shape
+    sil = {name: silhouette(np.asarray(m.vertices), np.asarray(m.faces), K, w, h)
+           for name, m in (("human", scene.human_mesh), ("object", scene.object_mesh))}
+    union = scene.human_mask | scene.object_mask
+    # cv2's silhouette is the pixel-centre one plus at most a 1-px rim, so it bounds the masks from outside ...
+    for name, mask in (("human", scene.human_mask), ("object", scene.object_mask)):
+        assert (mask & ~sil[name]).sum() <= 0.005 * mask.sum(), name
+    # ... and its 1-px erosion lies inside them
+    core = cv2.erode((sil["human"] | sil["object"]).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert (core & ~union).sum() <= 0.01 * core.sum()
+
+
 def test_keypoints_project_onto_the_person(small_scene):
     scene, folder = small_scene
     kp = json.loads((folder / "keypoints.json").read_text())

@@ -43,8 +43,15 @@ from stages.synth.textures import SKIN_TONES, Texture, random_texture
 FOV_DEG = 50.0
 # bumped when the files a scene writes change for the same (scenario, seed, size); gt/scene.json records it
 # and `tehor demo` regenerates a scene written by another version (2: keypoints.json has the 65 WHOLEBODY rows;
-# 3: the people are adults by Anny's age calibration)
-GENERATOR_VERSION = 3
+# 3: the people are adults by Anny's age calibration; 4: crisp edges, the masks on the mesh silhouettes)
+GENERATOR_VERSION = 4
+# Surface splats: HUMAN_SPLATS_512 on the body at 512 px (scaled with the image area), the object at the same
+# density, each with a tangential sigma of SPLAT_SCALE x the sample spacing.  A splat at a face's edge reaches
+# about 1.16 sigma past it at alpha 0.5, so this keeps the rendered edges, and the masks thresholded from them,
+# within about 0.1 px of the mesh silhouette.  Until version 3: 36 000 splats at 0.9 x spacing, whose edges
+# (and masks) lay about 1 px outside the mesh -- 8-23 % of a box's mask at 256 px (docs/departures.md).
+HUMAN_SPLATS_512 = 240_000
+SPLAT_SCALE = 0.5
 CONTACT_THRESH = 0.05  # m, the paper's contact definition (section 4.2)
 
 
@@ -229,13 +236,13 @@ def generate_scene(
 
     # --- appearance and render
     human_colors = _human_texture(body, out_b.rest_vertices.double().numpy(), rng)
-    n_h = n_human or int(36000 * (size / 512) ** 2) + 4000
+    n_h = n_human or int(HUMAN_SPLATS_512 * (size / 512) ** 2) + 4000
     mask_faces = body.sample_face_mask.numpy()
-    g_h = surface_gaussians(verts_w, faces[mask_faces], n_h, colors=human_colors, seed=seed)
+    g_h = surface_gaussians(verts_w, faces[mask_faces], n_h, colors=human_colors, scale_factor=SPLAT_SCALE, seed=seed)
     area_o = float(obj_world.area)
-    n_o = n_object or int(np.clip(area_o / 1.8 * n_h, 1500, 20000))
+    n_o = n_object or int(np.clip(area_o / 1.8 * n_h, 1500, 150_000))
     g_o = surface_gaussians(np.asarray(obj_world.vertices), np.asarray(obj_world.faces), n_o, color_fn=obj_texture,
-                            color_points=np.asarray(obj_local.vertices), seed=seed + 1)
+                            color_points=np.asarray(obj_local.vertices), scale_factor=SPLAT_SCALE, seed=seed + 1)
     floor_y = float(verts_w[:, 1].max())
     bg = procedural_background(size, size, cam.K.numpy(), floor_y, rng)
     g = Gaussians.cat([g_h, g_o])
