@@ -288,28 +288,49 @@ def test_object_depth_moves_in_proportion_to_weak_gradients(tiny_ws):
     assert moved(3e-4, 1e-8) > 0.8 * strong  # plain Adam: scale-free
 
 
-def test_contact_object_grad_scales_only_the_objects_share(tiny_ws):
-    """OptimConfig.contact_object_grad: L_contact's value and its gradient on the body are unchanged, its
-    gradient on the object pose is scaled by the factor (0: contact moves only the body)."""
+@pytest.mark.parametrize("term", ["contact", "collision"])
+def test_object_grad_scales_only_the_objects_share(tiny_ws, term):
+    """OptimConfig.contact_object_grad / collision_object_grad: the term's value and its gradient on the
+    body are unchanged, its gradient on the object pose is scaled by the factor (0: it moves only the body)."""
     from stages.optimize.losses import LossWeights
 
     ws, _ = tiny_ws
-    only_contact = LossWeights(rgb=0.0, mask=0.0, appr=0.0, contact=1.0, collision=0.0)
+    only = LossWeights(rgb=0.0, mask=0.0, appr=0.0, contact=float(term == "contact"), collision=float(term == "collision"))
     grads, values = {}, {}
     for a in (1.0, 0.25, 0.0):
-        loop = _loop(ws, weights=only_contact, tau=1.0, contact_object_grad=a)
+        loop = _loop(ws, weights=only, tau=1.0, **{f"{term}_object_grad": a})
+        if term == "collision":  # push the object into the body so that both sides penetrate
+            with torch.no_grad():
+                centre = loop.scene.forward().body.vertices.mean(0)
+                loop.scene.pose.t[:] = centre
         terms, _ = loop.losses(loop.scene.forward(), 0)
         loop.total(terms).backward()
         sc = loop.scene
-        values[a] = float(terms["contact"].detach())
+        values[a] = float(terms[term].detach())
         grads[a] = (sc.pose.t.grad.clone(), sc.pose.log_depth.grad.clone(), sc.params.pose.grad.clone())
     assert values[1.0] > 0 and values[0.25] == pytest.approx(values[1.0]) and values[0.0] == pytest.approx(values[1.0])
-    assert grads[1.0][0].abs().sum() > 0 and grads[1.0][1].abs() > 0
+    assert grads[1.0][0].abs().sum() > 0 and grads[1.0][1].abs() > 0 and grads[1.0][2].abs().sum() > 0
     for k in (0, 1):
         torch.testing.assert_close(grads[0.25][k], 0.25 * grads[1.0][k])
         assert grads[0.0][k].abs().sum() == 0
     for a in (0.25, 0.0):
         torch.testing.assert_close(grads[a][2], grads[1.0][2])
+
+
+def test_object_translation_keeps_its_depth_log_depth_moves_it(tiny_ws):
+    """ObjectPose.base_t: no gradient reaches t_z (a second channel along the viewing rays, which Adam
+    would drive at its full rate); a step on any term leaves it, and only log_depth changes the depth."""
+    ws, _ = tiny_ws
+    loop = _loop(ws, steps=3)
+    tz = float(loop.scene.pose.t[2].detach())
+    terms, _ = loop.losses(loop.scene.forward(), 0)
+    loop.total(terms).backward()
+    g = loop.scene.pose.t.grad
+    assert g[2] == 0 and g[:2].abs().sum() > 0
+    loop.run()
+    pose = loop.scene.pose
+    assert float(pose.t[2].detach()) == tz
+    assert float(pose.world_t()[2]) == pytest.approx(tz * float(pose.log_depth.exp()))
 
 
 def test_amodal_mask_lets_an_object_cover_the_human_mask_for_free(tiny_ws):
@@ -343,15 +364,14 @@ def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
         CONTACT_OBJECT_GRAD_SAME_BODY,
         OptimizeParams,
         _validate,
-        contact_object_grad,
+        object_grad,
     )
 
-    auto = OptimizeParams()
-    assert contact_object_grad(auto, "human contact") == CONTACT_OBJECT_GRAD_SAME_BODY == 0.1
-    assert contact_object_grad(auto, "human contact + floor") == contact_object_grad(auto, "mirrored contact") == 0.1
+    assert object_grad(None, "human contact") == CONTACT_OBJECT_GRAD_SAME_BODY == 0.1
+    assert object_grad(None, "human contact + floor") == object_grad(None, "mirrored contact") == 0.1
     for source in (None, "size prior", "depth model", "floor", "size prior + near right hand"):
-        assert contact_object_grad(auto, source) == 1.0
-    assert contact_object_grad(OptimizeParams(contact_object_grad=0.5), "human contact") == 0.5
+        assert object_grad(None, source) == 1.0
+    assert object_grad(0.5, "human contact") == 0.5 and object_grad(0.0, None) == 0.0
     pose = tmp_path / "pose.json"
     pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1, "depth_source": "human contact"}')
     assert depth_source(read_object_pose(pose)[3]) == "human contact"
@@ -363,3 +383,5 @@ def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
         read_object_pose(tmp_path / "missing.json")
     with pytest.raises(UsageError, match="--contact-object-grad"):
         _validate(OptimizeParams(contact_object_grad=-1.0))
+    with pytest.raises(UsageError, match="--collision-object-grad"):
+        _validate(OptimizeParams(collision_object_grad=-1.0))

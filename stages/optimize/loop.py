@@ -54,6 +54,8 @@ class OptimConfig:
     # scale of L_contact's gradient on the object (1: the paper's; the value and the gradient on the body
     # are unchanged): how far contact moves the object rather than the body
     contact_object_grad: float = 1.0
+    # the same for L_collision: how far collision pushes the object rather than the body
+    collision_object_grad: float = 1.0
     # L_mask: "composite" = each group's visible alpha in the front render (the paper's); "amodal" = each
     # group rendered alone, its error ignored on the other's mask (recon_mask_amodal)
     mask_mode: str = "composite"
@@ -284,8 +286,12 @@ class Optimization:
                     with self.timer("sdf"):
                         self.human_sdf = self.human_sdf_builder.build(fwd.body.vertices, *object_box(obj_pts))
                         self.human_sdf_step = step
+                R, t_o, s_o = fwd.R, fwd.t, fwd.s
+                a = float(self.config.collision_object_grad)
+                if a != 1.0:  # same values; the gradient on the object scaled by a
+                    obj_pts, R, t_o, s_o = (a * x + (1.0 - a) * x.detach() for x in (obj_pts, R, t_o, s_o))
                 if self.object_sdf is not None:
-                    coll = collision_loss(fwd.body.vertices, obj_pts, self.object_sdf, fwd.R, fwd.t, fwd.s, self.human_sdf,
+                    coll = collision_loss(fwd.body.vertices, obj_pts, self.object_sdf, R, t_o, s_o, self.human_sdf,
                                           self.config.collision_reduction)
                     terms["collision"] = coll.loss
                     info["human_inside_frac"] = coll.human_inside_fraction

@@ -53,9 +53,19 @@ class ObjectPose:
     def R(self) -> torch.Tensor:
         return rotation_6d_to_matrix(self.rot6d)
 
+    def base_t(self) -> torch.Tensor:
+        """Translation (3,) before the depth scale: ``t`` with its z held (no gradient reaches ``t[2]``).
+
+        The image sees the object's direction and apparent size, ``t_xy / t_z`` and ``s / t_z``: with t_z
+        free as well, moving t_z and compensating with s is a second channel along the viewing rays that
+        the image barely sees, and Adam (scale-free per coordinate) turns its small gradients into
+        full-rate steps, so the image terms slid objects 5-8 cm in depth on the benchmark (session 12).
+        With t_z held, (t_x, t_y, log_s, rot6d) reach every image and ``log_depth`` alone moves the depth."""
+        return torch.cat([self.t[:2], self.t[2:].detach()])
+
     def world_t(self) -> torch.Tensor:
-        """Translation (3,) of the world pose: ``e^log_depth t``."""
-        return self.t * self.log_depth.exp()
+        """Translation (3,) of the world pose: ``e^log_depth base_t``."""
+        return self.base_t() * self.log_depth.exp()
 
     def s(self) -> torch.Tensor:
         """Scale of the world pose: ``e^(log_s + log_depth)``."""

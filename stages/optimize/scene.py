@@ -2,7 +2,8 @@
 
 Parameter groups (Adam, each with its own learning rate):
 
-* ``object_pose``: 6D rotation, translation and log-scale of the object (stages/optimize/pose.py).
+* ``object_pose``: 6D rotation, translation (its z held: ``ObjectPose.base_t``) and log-scale of the object
+  (stages/optimize/pose.py).
 * ``object_depth``: the object's log depth-scale (``ObjectPose.log_depth``), the one channel the image
   cannot see: only the 3D terms (contact, collision, relation prior) move it, at its own rate.
 * ``human_pose``: body pose θ (per-bone axis-angle), global orientation, translation, shape β
@@ -142,7 +143,7 @@ class Scene:
             human = self.human.posed(self.params, out)
         R, t, s = self.pose.R(), self.pose.world_t(), self.pose.s()
         k = self.pose.log_depth.detach().exp()
-        image_object = similarity_transform(self.object, R, self.pose.t * k, self.pose.log_s.exp() * k)
+        image_object = similarity_transform(self.object, R, self.pose.base_t() * k, self.pose.log_s.exp() * k)
         gate = depth_gate(self.pose.log_depth)  # the same Gaussians, scaled about the camera by 1 with log_depth live
         obj = replace(image_object, means=image_object.means * gate, log_scales=image_object.log_scales + torch.log(gate))
         return SceneForward(out, human, obj, R, t, s, self.pose.log_depth, image_object)

@@ -28,10 +28,11 @@ steps, 0% human vertices inside.
 
 Contact-dependent option (docs/departures.md "Optimizer defaults"): captions without contact parts
 can optimize the object pose at ``lr_object_pose_noncontact`` (default None = ``lr_object_pose``).  ``tau_start`` enables a
-coarse-to-fine contact τ (off by default: no measured gain).  ``contact_object_grad`` scales L_contact's
-gradient on the object: by default 0.1 when init-object took the object's depth from the human contact
-(then contact moves mostly the body, the less certain side), else 1 (docs/departures.md "Contact moves
-the body after a contact init").
+coarse-to-fine contact τ (off by default: no measured gain).  ``contact_object_grad`` and
+``collision_object_grad`` scale L_contact's and L_collision's gradients on the object: by default 0.1 when
+init-object took the object's depth from the human contact (then these terms move mostly the body, the
+less certain side), else 1 (docs/departures.md "Contact moves the body after a contact init", session 12).
+The object's translation keeps its z (``ObjectPose.base_t``): only ``log_depth`` moves it along its rays.
 
 Resume: every ``--checkpoint-every`` steps and on Ctrl-C the state is saved to
 ``.tehor-resume/optimize.pt`` in the workspace (scratch, outside the atomic outputs);
@@ -124,6 +125,9 @@ class OptimizeParams:
     # init-object took the object's depth from the contacting parts (depth_cues.from_contact), else 1 (the
     # paper's) — docs/departures.md "Contact moves the body after a contact init"
     contact_object_grad: float | None = None
+    # the same for L_collision (the same auto rule: after a contact init, penetration is resolved mostly
+    # by moving the limbs, not by pushing the object out along its rays) — docs/departures.md, session 12
+    collision_object_grad: float | None = None
     # L_mask: "composite" (the paper's: each group's visible alpha in the front render) or "amodal" (each
     # group rendered alone, its error ignored on the other's mask; measured not better: docs/departures.md, session 9)
     mask_mode: str = "composite"
@@ -185,8 +189,9 @@ def _validate(p: OptimizeParams) -> None:
     for name in ("w_rgb", "w_mask", "w_appr", "w_contact", "w_collision", "w_relation", "w_relation_contact"):
         if not getattr(p, name) >= 0:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: weights must be >= 0")
-    if p.contact_object_grad is not None and not p.contact_object_grad >= 0:
-        raise UsageError(f"optimize --contact-object-grad {p.contact_object_grad}: must be >= 0")
+    for name in ("contact_object_grad", "collision_object_grad"):
+        if getattr(p, name) is not None and not getattr(p, name) >= 0:
+            raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: must be >= 0")
     if p.mask_mode not in ("composite", "amodal"):
         raise UsageError(f"optimize --mask-mode {p.mask_mode}: choose composite or amodal")
     if p.relation not in ("auto", "on", "off"):
@@ -221,19 +226,21 @@ def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
     return lrs
 
 
-# L_contact's object-side gradient scale when init-object placed the object's depth from the same fitted
-# body's contacting parts: contact then holds no depth evidence the object lacks, and the limbs are the
-# less certain side (docs/departures.md "Contact moves the body after a contact init")
+# L_contact's and L_collision's object-side gradient scale when init-object placed the object's depth from
+# the same fitted body's contacting parts: contact then holds no depth evidence the object lacks, and the
+# limbs are the less certain side (docs/departures.md "Contact moves the body after a contact init"; for
+# collision, session 12)
 CONTACT_OBJECT_GRAD_SAME_BODY = 0.1
 
 
-def contact_object_grad(p: OptimizeParams, depth_source: str | None) -> float:
-    """``p.contact_object_grad`` when set, else :data:`CONTACT_OBJECT_GRAD_SAME_BODY` for an object whose
-    depth init-object took from the contacting parts (``depth_cues.from_contact``), else 1.0."""
+def object_grad(value: float | None, depth_source: str | None) -> float:
+    """An explicit ``--contact-object-grad`` / ``--collision-object-grad`` ``value`` when set, else
+    :data:`CONTACT_OBJECT_GRAD_SAME_BODY` for an object whose depth init-object took from the contacting
+    parts (``depth_cues.from_contact``), else 1.0."""
     from stages.object.depth_cues import from_contact
 
-    if p.contact_object_grad is not None:
-        return float(p.contact_object_grad)
+    if value is not None:
+        return float(value)
     return CONTACT_OBJECT_GRAD_SAME_BODY if from_contact(depth_source) else 1.0
 
 
@@ -530,7 +537,8 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
-                         tau_anneal=p.tau_anneal, contact_object_grad=contact_object_grad(p, loaded.object_depth_source),
+                         tau_anneal=p.tau_anneal, contact_object_grad=object_grad(p.contact_object_grad, loaded.object_depth_source),
+                         collision_object_grad=object_grad(p.collision_object_grad, loaded.object_depth_source),
                          sdf_every=p.sdf_every, mask_mode=p.mask_mode,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
                          render_backend=p.renderer, seed=p.seed, **lrs)
@@ -599,7 +607,8 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
             "relations_left_to_contact": [r["relation"] for r in by_contact], "relation_dof": p.relation_dof,
             "relation_weight": weights.relation,
             "contact_tau": {"start": p.tau_start, "final": p.tau, "anneal": p.tau_anneal},
-            "contact_object_grad": config.contact_object_grad, "object_depth_source": loaded.object_depth_source,
+            "contact_object_grad": config.contact_object_grad, "collision_object_grad": config.collision_object_grad,
+            "object_depth_source": loaded.object_depth_source,
             "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
             "final": {k: round(v, 6) for k, v in last.items() if k in ("total", "rgb", "mask", "appr", "contact",
                                                                         "collision", "relation")},
@@ -614,8 +623,9 @@ STAGE = Stage(
     name="optimize",
     # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad;
     # 11: relations measured against init-human's fit; 12: the gaze's dead zone 15 deg (LOOK_TOL_DEG);
-    # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf)
-    version="13",
+    # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf);
+    # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad
+    version="14",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
