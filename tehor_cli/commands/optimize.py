@@ -51,6 +51,9 @@ def register(app: typer.Typer) -> None:
         contact_object_grad: float = typer.Option(None, "--contact-object-grad",
                                                   help="scale of L_contact's gradient on the object, >= 0 (default: 0.1 "
                                                   "when init-object set the depth from the human contact, else 1)"),
+        collision_object_grad: float = typer.Option(None, "--collision-object-grad",
+                                                    help="scale of L_collision's gradient on the object, >= 0 (default: "
+                                                    "as --contact-object-grad's: 0.1 after a contact init, else 1)"),
         mask_mode: str = typer.Option("composite", "--mask-mode",
                                       help="L_mask: composite (each group's visible alpha) | amodal (each group "
                                       "rendered alone, its error ignored on the other's mask)"),
@@ -83,6 +86,7 @@ def register(app: typer.Typer) -> None:
             w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof, relation_depth_prior=relation_depth_prior,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
             tau_start=tau_start, tau_anneal=tau_anneal, contact_object_grad=contact_object_grad,
+            collision_object_grad=collision_object_grad,
             mask_mode=mask_mode, guidance_scale=guidance_scale, t_min=t_min, t_max=t_max, grad_clip=grad_clip,
             upper_body_prob=upper_body_prob, resolution=resolution, renderer=renderer, seed=seed,
             sdf_every=sdf_every, checkpoint_every=checkpoint_every, resume=resume,
