@@ -58,9 +58,9 @@ class ObjectPose:
 
         The image sees the object's direction and apparent size, ``t_xy / t_z`` and ``s / t_z``: with t_z
         free as well, moving t_z and compensating with s is a second channel along the viewing rays that
-        the image barely sees, and Adam (scale-free per coordinate) turns its small gradients into
-        full-rate steps, so the image terms slid objects 5-8 cm in depth on the benchmark (session 12).
-        With t_z held, (t_x, t_y, log_s, rot6d) reach every image and ``log_depth`` alone moves the depth."""
+        the image barely sees, and Adam (scale-free per coordinate) can turn its small gradients into
+        full-rate steps (docs/departures.md, session 12).  With t_z held, (t_x, t_y, log_s, rot6d) reach
+        every image and ``log_depth`` alone moves the depth."""
         return torch.cat([self.t[:2], self.t[2:].detach()])
 
     def world_t(self) -> torch.Tensor:
