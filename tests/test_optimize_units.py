@@ -355,7 +355,7 @@ def test_amodal_mask_lets_an_object_cover_the_human_mask_for_free(tiny_ws):
     assert float(grads["amodal"]) == 0.0
 
 
-def test_contact_object_grad_auto_follows_the_init_depth_source(tmp_path):
+def test_object_grad_auto_follows_the_init_depth_source(tmp_path):
     """None (auto): 0.1 when init-object placed the depth from the human contact, else the paper's 1;
     an explicit value wins; negative values are a usage error."""
     from stages.base import UsageError

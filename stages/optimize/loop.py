@@ -36,6 +36,15 @@ CHECKPOINT_VERSION = 3  # 2: object pose has log_depth; 3: log_depth in its own 
 ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]
 
 
+def scale_grad(a: float, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The tensors with the same values and their gradients scaled by ``a`` (``a * x + (1 - a) * sg(x)``);
+    how L_contact / L_collision act on the object side only (``contact_object_grad``, ``collision_object_grad``)."""
+    a = float(a)
+    if a == 1.0:
+        return tensors
+    return tuple(a * x + (1.0 - a) * x.detach() for x in tensors)
+
+
 @dataclass
 class OptimConfig:
     steps: int = 200
@@ -274,10 +283,7 @@ class Optimization:
         with self.timer("losses"):
             if w.contact > 0 and bool(self.contact_mask.any()):
                 tau = self.config.contact_tau(step)
-                obj = fwd.object.means
-                a = float(self.config.contact_object_grad)
-                if a != 1.0:  # same value; the gradient on the object scaled by a
-                    obj = a * obj + (1.0 - a) * obj.detach()
+                (obj,) = scale_grad(self.config.contact_object_grad, fwd.object.means)
                 terms["contact"] = contact_loss(fwd.human.means[self.contact_mask], obj, tau)
                 info["tau"] = tau
             if w.collision > 0 and self.human_sdf_builder is not None:
@@ -286,10 +292,7 @@ class Optimization:
                     with self.timer("sdf"):
                         self.human_sdf = self.human_sdf_builder.build(fwd.body.vertices, *object_box(obj_pts))
                         self.human_sdf_step = step
-                R, t_o, s_o = fwd.R, fwd.t, fwd.s
-                a = float(self.config.collision_object_grad)
-                if a != 1.0:  # same values; the gradient on the object scaled by a
-                    obj_pts, R, t_o, s_o = (a * x + (1.0 - a) * x.detach() for x in (obj_pts, R, t_o, s_o))
+                obj_pts, R, t_o, s_o = scale_grad(self.config.collision_object_grad, obj_pts, fwd.R, fwd.t, fwd.s)
                 if self.object_sdf is not None:
                     coll = collision_loss(fwd.body.vertices, obj_pts, self.object_sdf, R, t_o, s_o, self.human_sdf,
                                           self.config.collision_reduction)
