@@ -182,6 +182,16 @@ def seed_table(summary: dict) -> list[str]:
     return lines
 
 
+def skipped_note(rows: list[dict]) -> str:
+    """A sentence when some stage runs were up to date and skipped (their times are the recorded ones)."""
+    n = sum(len(r.get("skipped", [])) for r in rows)
+    if not n:
+        return ""
+    total = sum(len(r.get("seconds", {})) + sum(len(v) for v in r.get("seconds_other_seeds", {}).values()) for r in rows)
+    return (f" {n} of {total} stage runs were up to date and skipped; their times below are those recorded when "
+            "they ran, so the run itself took less than their sum.")
+
+
 def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
     lines = [
         "# Synthetic HOI benchmark (`make bench-hoi`)" + (", ground-truth body" if meta.get("body") == "gt" else "")
@@ -190,7 +200,7 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
         f"{meta['n_scenes']} seeded synthetic scenes (`stages.synth`), {meta['size']}² images, embedded (offline, CPU) "
         f"backends, optimize steps: {meta['steps'] or 'stage default'}, optimize seeds per scene: "
         f"{meta.get('optimize_seeds', 1)}; generated {meta['date']} in "
-        f"{meta['total_s'] / 60:.1f} min on {meta['machine']}.",
+        f"{meta['total_s'] / 60:.1f} min on {meta['machine']}." + skipped_note(rows),
         "Metrics as in the paper (section 4.2), root-aligned: CD in cm (sum of both directed mean distances, "
         "10k surface samples), Contact = F1 of human vertices within 5 cm of the object, Collision = % of "
         "human vertices inside the object.  *Before optim.* is the state the init stages produce "
@@ -214,10 +224,12 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
         lines.append(f"- {mark}: {desc} ({vals})")
     lines += seed_table(summary)
     lines += ["", best_depth_paragraph(summary)]
+    if meta.get("body") != "gt":
+        lines += ["", body_distance_paragraph(rows)]
     lines += ["", "Per scene:", "", "| scene | seed | object | " + " | ".join(
         f"{LABELS[k]} before → after" for k in METRIC_KEYS) + " | CD_object after, per optimize seed "
-        "| CD_object, best depth (k) | time (s) |",
-        "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 3)]
+        "| CD_object, best depth (k) | body distance, pred / GT | time (s) |",
+        "|---|---|---|" + "---|" * (len(METRIC_KEYS) + 4)]
     for r in rows:
         cells = []
         for k in METRIC_KEYS:
@@ -228,6 +240,8 @@ def markdown(summary: dict, rows: list[dict], chk, meta: dict) -> str:
         cells.append(" / ".join(_fmt(m.get("cd_object_cm")) for m in by_seed.values()) or "—")
         bd = r.get("after_best_depth") or {}
         cells.append(f"{_fmt(bd.get('cd_object_cm'))} ({bd['k']:.3f})" if bd else "—")
+        k = (r.get("body_distance_ratio") or {}).get("before")
+        cells.append("—" if k is None else f"{k:.3f}")
         err = f" ({r['error']})" if r.get("error") else ""
         lines.append(f"| {r['scenario']}{err} | {r['seed']} | {r.get('object', '')} | " + " | ".join(cells)
                      + f" | {scene_seconds(r):.0f} |")
@@ -291,11 +305,14 @@ def main() -> int:
             run = run_pipeline_on_scene(folder / "scene", folder / "ws", optimize_steps=args.steps, force=args.force,
                                         extra=scene_extra(extra, folder / "scene", args.body))
             row["seconds"] |= run.seconds
+            row["skipped"] = list(run.skipped)
             row["before"] = run.before
+            row["body_distance_ratio"] = body_distance_ratios(folder / "ws")
             if run.after:
                 after, best = {"0": run.after}, {"0": after_best_depth(folder / "ws")}
                 for sd in range(1, args.optimize_seeds):
-                    ws_sd, secs = seed_workspace(folder, sd, force=args.force)
+                    ws_sd, secs, skipped = seed_workspace(folder, sd, force=args.force)
+                    row["skipped"] += [f"{name} (seed {sd})" for name in skipped]
                     after[str(sd)], best[str(sd)] = score_final_state(ws_sd, folder / "scene" / "gt"), after_best_depth(ws_sd)
                     row.setdefault("seconds_other_seeds", {})[str(sd)] = secs
                 row["after"], row["after_by_seed"] = mean_metrics(list(after.values())), after
@@ -321,6 +338,31 @@ def after_best_depth(ws: Path) -> dict:
     return best_object_depth(human, obj, ws.parent / "scene" / "gt", pred_root=root)
 
 
+def body_distance_ratios(ws: Path) -> dict:
+    """``{"before", "after"}``: ``body_distance_ratio`` of init-human's and optimize's body (None where the
+    stage has no body.npz); the scene's ground truth is ``ws/../scene/gt``."""
+    from stages.synth.metrics import body_distance_ratio, body_mesh
+
+    out = {}
+    for key, rel in (("before", "human/body.npz"), ("after", "optimize/body.npz")):
+        out[key] = body_distance_ratio(body_mesh(ws / rel)[1], ws.parent / "scene" / "gt") if (ws / rel).is_file() else None
+    return out
+
+
+def body_distance_paragraph(rows: list[dict]) -> str:
+    """The diagnostic of the body's scale: how far each fitted body's distance is from the GT's (one image
+    cannot tell a body from a larger, farther one)."""
+    ks = [r["body_distance_ratio"]["before"] for r in rows if (r.get("body_distance_ratio") or {}).get("before")]
+    if not ks:
+        return ""
+    dev = sorted(abs(k - 1.0) for k in ks)
+    return ("Diagnostic — *body distance*: the predicted pelvis's distance from the camera over the GT's "
+            f"(`stages.synth.metrics.body_distance_ratio`, before optimize): {min(ks):.3f}–{max(ks):.3f}, "
+            f"median |k − 1| {100 * statistics.median(dev):.1f} %. The fit gives every body about Anny's average adult "
+            "size, and one image cannot tell a body from one k times as large and k times as far; root-aligned, "
+            "every offset between the body and an object placed by the image is off by k − 1 of its depth.")
+
+
 def _upstream_outputs(ws: Path) -> dict:
     """The manifest's outputs of every stage before optimize (what the seed copies share)."""
     from tehor_cli.pipeline import stage_names
@@ -330,13 +372,15 @@ def _upstream_outputs(ws: Path) -> dict:
     return {name: (stages.get(name) or {}).get("outputs") for name in names[:names.index("optimize")]}
 
 
-def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, dict]:
+def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, dict, list[str]]:
     """Run optimize ``--seed seed`` + to-mesh in ``folder/ws-seed<seed>``, a copy of ``folder/ws``'s init
     (every output of the stages before optimize; optimize's other params as the pipeline ran them).  The
     copy is made again when ``ws``'s init changed or ``force``; otherwise the runner skips what is up to date.
-    Returns (workspace, seconds per stage)."""
+    Returns (workspace, seconds per stage, the stages that were up to date); a skipped stage's seconds are
+    those its manifest recorded (``tehor_cli.commands.demo.stage_seconds``)."""
     import shutil
 
+    from tehor_cli.commands.demo import stage_seconds
     from tehor_cli.manifest import Manifest
     from tehor_cli.pipeline import get_stage, replay_params, with_overrides
     from tehor_cli.runner import run_stage
@@ -347,16 +391,18 @@ def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, 
             shutil.rmtree(dst)
         shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".tehor.lock", ".tmp-*", "optimize", "mesh",
                                                                 "eval.json", "demo_metrics.json"))
-    seconds = {}
+    seconds, skipped = {}, []
     for name in ("optimize", "to-mesh"):
         stage = get_stage(name)
         params = replay_params(stage, Manifest(src))
         if name == "optimize":
             params = with_overrides(params, seed=seed)
         t = time.perf_counter()
-        run_stage(stage, dst, params, force=force)
-        seconds[name] = time.perf_counter() - t
-    return dst, seconds
+        outcome = run_stage(stage, dst, params, force=force)
+        seconds[name] = stage_seconds(dst, outcome, time.perf_counter() - t)
+        if not outcome.ran:
+            skipped.append(name)
+    return dst, seconds, skipped
 
 
 def scene_extra(extra: dict, scene_dir: Path, body: str) -> dict:

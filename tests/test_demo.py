@@ -65,8 +65,8 @@ def test_demo_end_to_end_small(tmp_path, bench_module):
     assert run.after["collision_pct"] == pytest.approx(ev["collision_percent"], abs=1e-6)
     # bench/hoi.py's other optimize seeds: a copy that shares the init, its own optimize seed and final state
     seed_workspace = bench_module("hoi").seed_workspace
-    ws1, secs = seed_workspace(run.ws.parent, 1)
-    assert ws1 == run.ws.parent / "ws-seed1" and set(secs) == {"optimize", "to-mesh"}
+    ws1, secs, skipped = seed_workspace(run.ws.parent, 1)
+    assert ws1 == run.ws.parent / "ws-seed1" and set(secs) == {"optimize", "to-mesh"} and skipped == []
     for f in ("human/body.npz", "object/pose.json", "background.png"):
         assert (ws1 / f).read_bytes() == (run.ws / f).read_bytes(), f
     m0, m1 = (json.loads((w / "manifest.json").read_text())["stages"] for w in (run.ws, ws1))
@@ -75,8 +75,18 @@ def test_demo_end_to_end_small(tmp_path, bench_module):
         {k: v for k, v in m0["optimize"]["params"].items() if k != "seed"}  # the pipeline's other settings
     assert (ws1 / "mesh" / "object_mesh.obj").is_file()
     mtime = (ws1 / "optimize" / "object_pose.json").stat().st_mtime_ns
-    seed_workspace(run.ws.parent, 1)  # nothing changed: the runner skips both stages
+    _, secs_again, skipped = seed_workspace(run.ws.parent, 1)  # nothing changed: the runner skips both stages
     assert (ws1 / "optimize" / "object_pose.json").stat().st_mtime_ns == mtime
+    assert skipped == ["optimize", "to-mesh"]
+    recorded = json.loads((ws1 / "manifest.json").read_text())["stages"]
+    assert secs_again == {k: pytest.approx(recorded[k]["seconds"]) for k in ("optimize", "to-mesh")}  # as they ran
+    assert secs_again["optimize"] > 0
+    # the same demo again: every stage is up to date; its times are the ones recorded when the stages ran
+    again = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, quick=True)
+    assert {"init-human", "init-object", "optimize", "to-mesh"} <= set(again.skipped)
+    recorded = json.loads((run.ws / "manifest.json").read_text())["stages"]
+    assert again.seconds["optimize"] == pytest.approx(recorded["optimize"]["seconds"]) and again.seconds["optimize"] > 0
+    assert again.after["cd_object_cm"] == pytest.approx(run.after["cd_object_cm"])
     # --gt-body: init-human imports the scene's true body (CD_human 0 before optimize), the rest reruns
     gt = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, quick=True, gt_body=True)
     assert gt.before["cd_human_cm"] == pytest.approx(0.0, abs=1e-3)

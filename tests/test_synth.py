@@ -301,6 +301,19 @@ def test_best_object_depth_finds_the_depth_the_image_leaves_open(small_scene):
     assert best["cd_object_cm"] > 0.5 * plain
 
 
+def test_body_distance_ratio_is_one_at_the_gt_and_follows_a_scaled_body(small_scene, body):
+    """The GT body is at ratio 1; the same body scaled about the camera by k (same image) is at k."""
+    from stages.core.body import BodyParams
+    from stages.synth.metrics import body_distance_ratio
+
+    _, folder = small_scene
+    with torch.no_grad():
+        root = body.forward(BodyParams.load(folder / "gt" / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
+    assert body_distance_ratio(root, folder / "gt", body) == pytest.approx(1.0)
+    assert body_distance_ratio(1.08 * root, folder / "gt", body) == pytest.approx(1.08)
+    assert body_distance_ratio(root + [0.3, 0.0, 0.0], folder / "gt", body) > 1.0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_every_scenario_labels_match_its_caption(name, body):

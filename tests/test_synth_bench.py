@@ -149,7 +149,19 @@ def test_best_depth_diagnostic_and_the_f1_threshold_shown(hoi):
     md = hoi.markdown(s, rows, hoi.checks(s), {"n_scenes": 2, "size": 64, "steps": 5, "date": "d", "total_s": 6,
                                                "machine": "m"})
     assert "contact 15.000 → 10.000 cm (0.200 × before)" in md
-    assert "| 12.000 (0.950) |" in md and "| 8.000 (1.020) |" in md
+    assert "| 12.000 (0.950) | — |" in md and "| 8.000 (1.020) | — |" in md
+    assert "body distance" not in hoi.body_distance_paragraph(rows)  # no ratios recorded: no paragraph
+    rows[0]["body_distance_ratio"] = {"before": 1.06, "after": 1.061}
+    rows[1]["body_distance_ratio"] = {"before": 0.97, "after": 0.97}
+    md = hoi.markdown(s, rows, hoi.checks(s), {"n_scenes": 2, "size": 64, "steps": 5, "date": "d", "total_s": 6,
+                                               "machine": "m"})
+    assert "| 12.000 (0.950) | 1.060 |" in md and "0.970–1.060, median |k − 1| 4.5 %" in md
+    assert "up to date" not in md
+    rows[0]["skipped"] = ["optimize"]
+    assert "1 of 2 stage runs were up to date and skipped" in hoi.skipped_note(rows)
+    md_gt = hoi.markdown(s, rows, hoi.checks(s), {"n_scenes": 2, "size": 64, "steps": 5, "date": "d", "total_s": 6,
+                                                  "machine": "m", "body": "gt"})
+    assert "median |k − 1|" not in md_gt
     assert "best depth" not in hoi.best_depth_paragraph(hoi.summarize([_row("contact", (6, 40, 0.2, 3.0), (5, 20, 0.6, 0.5))]))
 
 

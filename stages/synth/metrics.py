@@ -15,6 +15,10 @@ joint (pelvis) coincides with the GT's.
 object's image-preserving depths (the object scaled about the camera centre), the human as predicted.
 It bounds what any placement of the object consistent with the image can reach against that body, so
 it separates the body's share of the object error from the object placement's.
+:func:`body_distance_ratio` is another: the predicted root's distance from the camera over the GT's.  One
+image cannot tell a body from one k times as large and k times as far; the fit takes Anny's average adult
+size, so a taller or shorter person comes out at k ≠ 1, and the root alignment carries that into every
+relative offset of the object (docs/departures.md, session 13).
 """
 
 from __future__ import annotations
@@ -78,6 +82,19 @@ def _root_shift(gt_dir: Path, body, pred_root: np.ndarray | None, human: trimesh
         gt_human = gt_human if gt_human is not None else _mesh(gt_dir / "human_mesh.obj")
         pred_root = np.asarray(human.vertices).mean(0) - np.asarray(gt_human.vertices).mean(0) + gt_root
     return gt_root - np.asarray(pred_root, dtype=np.float64)
+
+
+def body_distance_ratio(pred_root: np.ndarray, gt_dir: Path, body=None) -> float:
+    """|pred_root| / |GT root|: the predicted pelvis's distance from the camera (at the origin of the
+    camera-frame meshes) over the GT pelvis's; 1 for a body at the right scale and depth."""
+    import torch
+
+    from stages.core.body import BodyParams, load_body_model
+
+    body = body or load_body_model("anny")
+    with torch.no_grad():
+        gt_root = body.forward(BodyParams.load(Path(gt_dir) / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
+    return float(np.linalg.norm(np.asarray(pred_root, dtype=np.float64)) / np.linalg.norm(gt_root))
 
 
 def best_object_depth(human: trimesh.Trimesh, obj: trimesh.Trimesh, gt_dir: Path, body=None,

@@ -36,7 +36,8 @@ class PipelineRun:
 
     scene_dir: Path
     ws: Path
-    seconds: dict[str, float] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)  # a skipped (up to date) stage: as recorded when it ran
+    skipped: list[str] = field(default_factory=list)  # the stages that were up to date
     before: dict[str, Any] | None = None
     after: dict[str, Any] | None = None
     eval_json: dict[str, Any] | None = None
@@ -85,6 +86,16 @@ QUICK = {
 }
 
 
+def stage_seconds(ws: Path, outcome, wall: float) -> float:
+    """``wall`` (the seconds ``run_stage`` took) when the stage ran (``tehor_cli.runner.RunOutcome``); for one
+    that was up to date and skipped, the seconds the manifest recorded when its outputs were made (0 if none)."""
+    if outcome.ran:
+        return float(wall)
+    from tehor_cli.manifest import Manifest
+
+    return float((Manifest(ws).record(outcome.stage) or {}).get("seconds") or 0.0)
+
+
 def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | None = None, force: bool = False,
                           stages: tuple[str, ...] = DEMO_STAGES,
                           extra: dict[str, dict[str, Any]] | None = None) -> PipelineRun:
@@ -114,8 +125,10 @@ def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | No
         params = with_overrides(params, **(extra or {}).get(name, {}))
         info(f"[bold][{i + 1}/{len(stages)}][/] {name}")
         t = time.perf_counter()
-        run_stage(stage, ws, params, force=force)
-        result.seconds[name] = time.perf_counter() - t
+        outcome = run_stage(stage, ws, params, force=force)
+        result.seconds[name] = stage_seconds(ws, outcome, time.perf_counter() - t)
+        if not outcome.ran:
+            result.skipped.append(name)
         if name == "init-object" and (ws / "human" / "body.npz").is_file():
             result.before = score_initial_state(ws, scene_dir / "gt", template=scene_dir / "object_template.obj")
     if (ws / "mesh" / "human_mesh.obj").is_file() and (ws / "optimize" / "body.npz").is_file():
