@@ -356,22 +356,25 @@ def test_amodal_mask_lets_an_object_cover_the_human_mask_for_free(tiny_ws):
 
 
 def test_object_grad_auto_follows_the_init_depth_source(tmp_path):
-    """None (auto): 0.1 when init-object placed the depth from the human contact, else the paper's 1;
-    an explicit value wins; negative values are a usage error."""
+    """None (auto): the term's same-body scale (contact 0.03, collision 0.1) when init-object placed the depth
+    from the human contact, else the paper's 1; an explicit value wins; negative values are a usage error."""
     from stages.base import UsageError
     from stages.object.pose import PoseFileError, depth_source, read_object_pose
     from stages.optimize.stage import (
+        COLLISION_OBJECT_GRAD_SAME_BODY,
         CONTACT_OBJECT_GRAD_SAME_BODY,
         OptimizeParams,
         _validate,
         object_grad,
     )
 
-    assert object_grad(None, "human contact") == CONTACT_OBJECT_GRAD_SAME_BODY == 0.1
-    assert object_grad(None, "human contact + floor") == object_grad(None, "mirrored contact") == 0.1
-    for source in (None, "size prior", "depth model", "floor", "size prior + near right hand"):
-        assert object_grad(None, source) == 1.0
-    assert object_grad(0.5, "human contact") == 0.5 and object_grad(0.0, None) == 0.0
+    assert (CONTACT_OBJECT_GRAD_SAME_BODY, COLLISION_OBJECT_GRAD_SAME_BODY) == (0.03, 0.1)
+    for same in (CONTACT_OBJECT_GRAD_SAME_BODY, COLLISION_OBJECT_GRAD_SAME_BODY):
+        assert object_grad(None, "human contact", same) == same
+        assert object_grad(None, "human contact + floor", same) == object_grad(None, "mirrored contact", same) == same
+        for source in (None, "size prior", "depth model", "floor", "size prior + near right hand"):
+            assert object_grad(None, source, same) == 1.0
+        assert object_grad(0.5, "human contact", same) == 0.5 and object_grad(0.0, None, same) == 0.0
     pose = tmp_path / "pose.json"
     pose.write_text('{"R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,2], "s": 1, "depth_source": "human contact"}')
     assert depth_source(read_object_pose(pose)[3]) == "human contact"

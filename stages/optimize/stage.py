@@ -125,8 +125,9 @@ class OptimizeParams:
     # init-object took the object's depth from the contacting parts (depth_cues.from_contact), else 1 (the
     # paper's) — docs/departures.md "Contact moves the body after a contact init"
     contact_object_grad: float | None = None
-    # the same for L_collision (the same auto rule: after a contact init, penetration is resolved mostly
-    # by moving the limbs, not by pushing the object out along its rays) — docs/departures.md, session 12
+    # the same for L_collision (auto: COLLISION_OBJECT_GRAD_SAME_BODY after a contact init, where penetration
+    # is resolved mostly by moving the limbs, not by pushing the object out along its rays), else 1 —
+    # docs/departures.md, session 12
     collision_object_grad: float | None = None
     # L_mask: "composite" (the paper's: each group's visible alpha in the front render) or "amodal" (each
     # group rendered alone, its error ignored on the other's mask; measured not better: docs/departures.md, session 9)
@@ -226,22 +227,24 @@ def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
     return lrs
 
 
-# L_contact's and L_collision's object-side gradient scale when init-object placed the object's depth from
+# L_contact's and L_collision's object-side gradient scales when init-object placed the object's depth from
 # the same fitted body's contacting parts: contact then holds no depth evidence the object lacks, and the
-# limbs are the less certain side (docs/departures.md "Contact moves the body after a contact init"; for
-# collision, session 12)
-CONTACT_OBJECT_GRAD_SAME_BODY = 0.1
+# limbs are the less certain side (docs/departures.md "Contact moves the body after a contact init").
+# Collision's since session 12; contact's 0.1 -> 0.03 in session 13: at 0.1 its steady pull still walked
+# objects along their rays, away from good inits (docs/departures.md, session 13)
+CONTACT_OBJECT_GRAD_SAME_BODY = 0.03
+COLLISION_OBJECT_GRAD_SAME_BODY = 0.1
 
 
-def object_grad(value: float | None, depth_source: str | None) -> float:
+def object_grad(value: float | None, depth_source: str | None, same_body: float) -> float:
     """An explicit ``--contact-object-grad`` / ``--collision-object-grad`` ``value`` when set, else
-    :data:`CONTACT_OBJECT_GRAD_SAME_BODY` for an object whose depth init-object took from the contacting
-    parts (``depth_cues.from_contact``), else 1.0."""
+    ``same_body`` (:data:`CONTACT_OBJECT_GRAD_SAME_BODY` / :data:`COLLISION_OBJECT_GRAD_SAME_BODY`) for an
+    object whose depth init-object took from the contacting parts (``depth_cues.from_contact``), else 1.0."""
     from stages.object.depth_cues import from_contact
 
     if value is not None:
         return float(value)
-    return CONTACT_OBJECT_GRAD_SAME_BODY if from_contact(depth_source) else 1.0
+    return float(same_body) if from_contact(depth_source) else 1.0
 
 
 def relation_weight(p: OptimizeParams, relations: list[dict], contact: bool) -> float:
@@ -536,9 +539,11 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
+    source = loaded.object_depth_source
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
-                         tau_anneal=p.tau_anneal, contact_object_grad=object_grad(p.contact_object_grad, loaded.object_depth_source),
-                         collision_object_grad=object_grad(p.collision_object_grad, loaded.object_depth_source),
+                         tau_anneal=p.tau_anneal,
+                         contact_object_grad=object_grad(p.contact_object_grad, source, CONTACT_OBJECT_GRAD_SAME_BODY),
+                         collision_object_grad=object_grad(p.collision_object_grad, source, COLLISION_OBJECT_GRAD_SAME_BODY),
                          sdf_every=p.sdf_every, mask_mode=p.mask_mode,
                          upper_body_prob=p.upper_body_prob, novel_size=max(loaded.targets.width, loaded.targets.height),
                          render_backend=p.renderer, seed=p.seed, **lrs)
@@ -624,8 +629,9 @@ STAGE = Stage(
     # 7: log_depth in its own group; 8: its Adam eps 1e-2, lr 1e-2; 9: eps 3e-3; 10: contact_object_grad;
     # 11: relations measured against init-human's fit; 12: the gaze's dead zone 15 deg (LOOK_TOL_DEG);
     # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf);
-    # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad
-    version="14",
+    # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad;
+    # 15: contact's object side 0.03 after a contact init (was 0.1, shared with collision)
+    version="15",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

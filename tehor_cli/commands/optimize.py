@@ -49,11 +49,11 @@ def register(app: typer.Typer) -> None:
                                         "--tau (default: off, the paper's fixed τ)"),
         tau_anneal: float = typer.Option(0.5, "--tau-anneal", help="share of the steps over which τ anneals"),
         contact_object_grad: float = typer.Option(None, "--contact-object-grad",
-                                                  help="scale of L_contact's gradient on the object, >= 0 (default: 0.1 "
+                                                  help="scale of L_contact's gradient on the object, >= 0 (default: 0.03 "
                                                   "when init-object set the depth from the human contact, else 1)"),
         collision_object_grad: float = typer.Option(None, "--collision-object-grad",
                                                     help="scale of L_collision's gradient on the object, >= 0 (default: "
-                                                    "as --contact-object-grad's: 0.1 after a contact init, else 1)"),
+                                                    "0.1 when init-object set the depth from the human contact, else 1)"),
         mask_mode: str = typer.Option("composite", "--mask-mode",
                                       help="L_mask: composite (each group's visible alpha) | amodal (each group "
                                       "rendered alone, its error ignored on the other's mask)"),
