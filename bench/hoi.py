@@ -359,8 +359,9 @@ def body_distance_paragraph(rows: list[dict]) -> str:
     return ("Diagnostic — *body distance*: the predicted pelvis's distance from the camera over the GT's "
             f"(`stages.synth.metrics.body_distance_ratio`, before optimize): {min(ks):.3f}–{max(ks):.3f}, "
             f"median |k − 1| {100 * statistics.median(dev):.1f} %. The fit gives every body about Anny's average adult "
-            "size, and one image cannot tell a body from one k times as large and k times as far; root-aligned, "
-            "every offset between the body and an object placed by the image is off by k − 1 of its depth.")
+            "size, and one image cannot tell a body from one k times as large and k times as far. Root-aligned, an "
+            "object placed right in the camera frame is then off, relative to the body, by (k − 1) × the body's "
+            "distance; one placed right relative to the body is k times too large.")
 
 
 def _upstream_outputs(ws: Path) -> dict:
