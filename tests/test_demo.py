@@ -87,6 +87,12 @@ def test_demo_end_to_end_small(tmp_path, bench_module):
     recorded = json.loads((run.ws / "manifest.json").read_text())["stages"]
     assert again.seconds["optimize"] == pytest.approx(recorded["optimize"]["seconds"]) and again.seconds["optimize"] > 0
     assert again.after["cd_object_cm"] == pytest.approx(run.after["cd_object_cm"])
+    from tehor_cli.commands.demo import print_table
+    from tehor_cli.console import out
+
+    with out.capture() as cap:
+        print_table(again, "again")
+    assert "up to date, skipped" in cap.get()  # the caption under the time table; the skipped columns are starred
     # --gt-body: init-human imports the scene's true body (CD_human 0 before optimize), the rest reruns
     gt = demo_scene("hold-right-hand", tmp_path / "demo", seed=0, size=128, quick=True, gt_body=True)
     assert gt.before["cd_human_cm"] == pytest.approx(0.0, abs=1e-3)
