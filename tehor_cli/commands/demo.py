@@ -159,7 +159,7 @@ def print_table(run: PipelineRun, title: str) -> None:
     times = Table(title="time per stage (s)", caption="* up to date, skipped: the time recorded when it ran"
                   if run.skipped else None)
     for name in run.seconds:
-        times.add_column(f"{name}*" if name in run.skipped else name, justify="right")
+        times.add_column(f"*{name}" if name in run.skipped else name, justify="right")
     times.add_row(*[f"{s:.1f}" for s in run.seconds.values()])
     out.print(times)
 
