@@ -378,13 +378,12 @@ def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, 
     (every output of the stages before optimize; optimize's other params as the pipeline ran them).  The
     copy is made again when ``ws``'s init changed or ``force``; otherwise the runner skips what is up to date.
     Returns (workspace, seconds per stage, the stages that were up to date); a skipped stage's seconds are
-    those its manifest recorded (``tehor_cli.commands.demo.stage_seconds``)."""
+    those its manifest recorded (``tehor_cli.commands.demo.timed_run``)."""
     import shutil
 
-    from tehor_cli.commands.demo import stage_seconds
+    from tehor_cli.commands.demo import timed_run
     from tehor_cli.manifest import Manifest
     from tehor_cli.pipeline import get_stage, replay_params, with_overrides
-    from tehor_cli.runner import run_stage
 
     src, dst = folder / "ws", folder / f"ws-seed{seed}"
     if force or not dst.is_dir() or _upstream_outputs(src) != _upstream_outputs(dst):
@@ -398,10 +397,8 @@ def seed_workspace(folder: Path, seed: int, force: bool = False) -> tuple[Path, 
         params = replay_params(stage, Manifest(src))
         if name == "optimize":
             params = with_overrides(params, seed=seed)
-        t = time.perf_counter()
-        outcome = run_stage(stage, dst, params, force=force)
-        seconds[name] = stage_seconds(dst, outcome, time.perf_counter() - t)
-        if not outcome.ran:
+        seconds[name], ran = timed_run(stage, dst, params, force=force)
+        if not ran:
             skipped.append(name)
     return dst, seconds, skipped
 

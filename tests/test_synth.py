@@ -303,12 +303,11 @@ def test_best_object_depth_finds_the_depth_the_image_leaves_open(small_scene):
 
 def test_body_distance_ratio_is_one_at_the_gt_and_follows_a_scaled_body(small_scene, body):
     """The GT body is at ratio 1; the same body scaled about the camera by k (same image) is at k."""
-    from stages.core.body import BodyParams
-    from stages.synth.metrics import body_distance_ratio
+    from stages.synth.metrics import body_distance_ratio, body_mesh, body_root
 
     _, folder = small_scene
-    with torch.no_grad():
-        root = body.forward(BodyParams.load(folder / "gt" / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
+    root = body_root(folder / "gt" / "body.npz", body)
+    np.testing.assert_array_equal(root, body_mesh(folder / "gt" / "body.npz", body)[1])  # joints alone, same root
     assert body_distance_ratio(root, folder / "gt", body) == pytest.approx(1.0)
     assert body_distance_ratio(1.08 * root, folder / "gt", body) == pytest.approx(1.08)
     assert body_distance_ratio(root + [0.3, 0.0, 0.0], folder / "gt", body) > 1.0

@@ -29,9 +29,10 @@ steps, 0% human vertices inside.
 Contact-dependent option (docs/departures.md "Optimizer defaults"): captions without contact parts
 can optimize the object pose at ``lr_object_pose_noncontact`` (default None = ``lr_object_pose``).  ``tau_start`` enables a
 coarse-to-fine contact τ (off by default: no measured gain).  ``contact_object_grad`` and
-``collision_object_grad`` scale L_contact's and L_collision's gradients on the object: by default 0.1 when
-init-object took the object's depth from the human contact (then these terms move mostly the body, the
-less certain side), else 1 (docs/departures.md "Contact moves the body after a contact init", session 12).
+``collision_object_grad`` scale L_contact's and L_collision's gradients on the object: by default 0.03 and
+0.1 when init-object took the object's depth from the human contact (then these terms move mostly the body,
+the less certain side), else 1 (docs/departures.md "Contact moves the body after a contact init", sessions
+12 and 13).
 The object's translation keeps its z (``ObjectPose.base_t``): only ``log_depth`` moves it along its rays.
 
 Resume: every ``--checkpoint-every`` steps and on Ctrl-C the state is saved to

@@ -71,13 +71,7 @@ def _root_shift(gt_dir: Path, body, pred_root: np.ndarray | None, human: trimesh
                 gt_human: trimesh.Trimesh | None = None) -> np.ndarray:
     """(3,) translation putting the predicted root on the GT's (see :func:`score`); the meshes' centroids
     stand in for a missing ``pred_root`` (``gt_human`` is read from ``gt_dir`` only then, when not given)."""
-    import torch
-
-    from stages.core.body import BodyParams, load_body_model
-
-    body = body or load_body_model("anny")
-    with torch.no_grad():
-        gt_root = body.forward(BodyParams.load(gt_dir / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
+    gt_root = body_root(Path(gt_dir) / "body.npz", body)
     if pred_root is None:
         gt_human = gt_human if gt_human is not None else _mesh(gt_dir / "human_mesh.obj")
         pred_root = np.asarray(human.vertices).mean(0) - np.asarray(gt_human.vertices).mean(0) + gt_root
@@ -87,13 +81,7 @@ def _root_shift(gt_dir: Path, body, pred_root: np.ndarray | None, human: trimesh
 def body_distance_ratio(pred_root: np.ndarray, gt_dir: Path, body=None) -> float:
     """|pred_root| / |GT root|: the predicted pelvis's distance from the camera (at the origin of the
     camera-frame meshes) over the GT pelvis's; 1 for a body at the right scale and depth."""
-    import torch
-
-    from stages.core.body import BodyParams, load_body_model
-
-    body = body or load_body_model("anny")
-    with torch.no_grad():
-        gt_root = body.forward(BodyParams.load(Path(gt_dir) / "body.npz")).joints[body.joint_index("pelvis")].double().numpy()
+    gt_root = body_root(Path(gt_dir) / "body.npz", body)
     return float(np.linalg.norm(np.asarray(pred_root, dtype=np.float64)) / np.linalg.norm(gt_root))
 
 
@@ -133,6 +121,18 @@ def object_mesh_from_pose(canonical: trimesh.Trimesh, pose_path: Path) -> trimes
     R, t, s = load_object_pose(pose_path)
     v = s * np.asarray(canonical.vertices) @ np.asarray(R).T + np.asarray(t)
     return trimesh.Trimesh(v, canonical.faces, process=False)
+
+
+def body_root(body_npz: Path, body=None) -> np.ndarray:
+    """The root joint (pelvis, (3,) float64) of a body.npz; the joints only, no mesh."""
+    import torch
+
+    from stages.core.body import BodyParams, load_body_model
+
+    body = body or load_body_model("anny")
+    with torch.no_grad():
+        out = body.forward(BodyParams.load(body_npz), vertices=False)
+    return out.joints[body.joint_index("pelvis")].double().numpy()
 
 
 def body_mesh(body_npz: Path, body=None) -> tuple[trimesh.Trimesh, np.ndarray]:

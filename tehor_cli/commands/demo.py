@@ -86,14 +86,17 @@ QUICK = {
 }
 
 
-def stage_seconds(ws: Path, outcome, wall: float) -> float:
-    """``wall`` (the seconds ``run_stage`` took) when the stage ran (``tehor_cli.runner.RunOutcome``); for one
-    that was up to date and skipped, the seconds the manifest recorded when its outputs were made (0 if none)."""
-    if outcome.ran:
-        return float(wall)
+def timed_run(stage, ws: Path, params, force: bool = False) -> tuple[float, bool]:
+    """``run_stage`` and (seconds, ran): the wall time it took when the stage ran; for a stage that was up to
+    date and skipped, the seconds the manifest recorded when its outputs were made (0 if none)."""
     from tehor_cli.manifest import Manifest
+    from tehor_cli.runner import run_stage
 
-    return float((Manifest(ws).record(outcome.stage) or {}).get("seconds") or 0.0)
+    t = time.perf_counter()
+    outcome = run_stage(stage, ws, params, force=force)
+    if outcome.ran:
+        return time.perf_counter() - t, True
+    return float((Manifest(ws).record(stage.name) or {}).get("seconds") or 0.0), False
 
 
 def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | None = None, force: bool = False,
@@ -105,7 +108,6 @@ def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | No
     """
     from stages.synth.metrics import score_final_state, score_initial_state
     from tehor_cli.pipeline import get_stage, with_overrides
-    from tehor_cli.runner import run_stage
     from tehor_cli.workspace import resolve_workspace
 
     scene_dir = Path(scene_dir).resolve()
@@ -124,10 +126,8 @@ def run_pipeline_on_scene(scene_dir: Path, ws: Path, *, optimize_steps: int | No
         params = with_overrides(stage.params(), **stage_overrides(name, scene_dir, caption, optimize_steps))
         params = with_overrides(params, **(extra or {}).get(name, {}))
         info(f"[bold][{i + 1}/{len(stages)}][/] {name}")
-        t = time.perf_counter()
-        outcome = run_stage(stage, ws, params, force=force)
-        result.seconds[name] = stage_seconds(ws, outcome, time.perf_counter() - t)
-        if not outcome.ran:
+        result.seconds[name], ran = timed_run(stage, ws, params, force=force)
+        if not ran:
             result.skipped.append(name)
         if name == "init-object" and (ws / "human" / "body.npz").is_file():
             result.before = score_initial_state(ws, scene_dir / "gt", template=scene_dir / "object_template.obj")
