@@ -187,6 +187,22 @@ def test_pose_init_on_synthetic_fixture_many_seeds():
     _check_cases(range(6, 46))
 
 
+def test_refining_more_finalists_never_scores_below_refining_fewer():
+    """search_pose hill-climbs the best N_REFINE (12) finalists; until session 14 it refined 5.  The best refined
+    score over a superset of starts (each refined with the same seed) can only be higher or equal."""
+    from stages.object.pose_init import N_REFINE
+    from stages.object.primitives import primitive_mesh
+
+    box = primitive_mesh("box", (0.116, 0.106, 0.176))
+    box.vertices = np.asarray(box.vertices) / np.linalg.norm(np.ptp(np.asarray(box.vertices), axis=0))
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    for seed in (3, 11):
+        sc = make_object_scene(seed, size=64, mesh=box, s=0.3)
+        few = search_pose(v, f, sc.mask, sc.K, size_m=0.3, n_rotations=256, n_refine=5)
+        more = search_pose(v, f, sc.mask, sc.K, size_m=0.3, n_rotations=256)
+        assert N_REFINE > 5 and more.score >= few.score - 1e-12
+
+
 def test_posed_gaussians_follow_the_pose_and_refinement_never_worsens():
     sc = make_object_scene(4, size=96)
     g = mesh_to_gaussians(sc.mesh, n=1500)

@@ -73,6 +73,27 @@ def test_relation_default_is_auto_and_parses_relations_on_the_fly(ws, tmp_path):
     assert [r["relation"] for r in info["relations"]] == ["holding"]
 
 
+def test_an_object_init_object_put_on_the_floor_gets_no_depth_only_relation(ws, tmp_path):
+    """depth_source "floor": the depth-only L_relation would move the object off the floor plane, so it is off
+    (logged); a floor *clamp* of another cue, no depth source and --relation-dof full keep the relation."""
+    from stages.object.pose import load_object_pose, save_object_pose
+    from stages.optimize.stage import floor_locked_relations
+
+    cap = json.loads((ws / "caption.json").read_text())
+    _caption(ws, contact=[], holistic=f"A person is looking at a {cap['object']} on the floor.")
+    R, t, s = load_object_pose(ws / "object/pose.json")
+    save_object_pose(ws / "object/pose.json", R, t, s, depth_source="floor")
+    res, rows = _run(ws, tmp_path, relation="auto")
+    assert res.info["relations"] == [] and res.info["relations_off_on_floor"] == ["looking at"]
+    assert res.info["relation_weight"] == 0.0 and "rel_looking_at" not in rows[0]
+    res, _ = _run(ws, tmp_path, relation="auto", relation_dof="full")
+    assert [r["relation"] for r in res.info["relations"]] == ["looking at"] and res.info["relations_off_on_floor"] == []
+    rels = [{"relation": "looking at", "subject": ["head"]}]
+    assert floor_locked_relations(rels, "depth", "size prior + floor") == (rels, [])
+    assert floor_locked_relations(rels, "depth", None) == (rels, [])
+    assert floor_locked_relations(rels, "depth", "floor") == ([], rels)
+
+
 def test_relation_prior_moves_a_far_object_toward_the_hand(ws, tmp_path):
     """Object 40 cm off sideways: with the prior on (--relation-dof full) the holding term is > 0 and shrinks."""
     from stages.object.pose import load_object_pose, save_object_pose

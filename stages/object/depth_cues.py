@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 HUMAN_CONTACT, MIRRORED_CONTACT = "human contact", "mirrored contact"  # the sources from the contact parts
+FLOOR = "floor"  # the source when the floor plane alone set the depth (an object on the floor, no contact)
 OCCLUSION_SIZE = 128  # longest side (pixels) of the maps the occlusion test renders
 OCCLUSION_MARGIN_M = 0.03  # depth differences below this are no evidence either way
 OCCLUSION_GAIN = 0.05  # the mirrored depth must lower the violation fraction by at least this much
@@ -116,6 +117,13 @@ def from_contact(source: str | None) -> bool:
     return bool(source) and source.split(" + ")[0] in (HUMAN_CONTACT, MIRRORED_CONTACT)
 
 
+def from_floor(source: str | None) -> bool:
+    """Whether the floor plane alone set the depth (the object rests on the floor): then the depth is not free
+    along the viewing rays, which would lift the object off the floor or sink it in.  A floor *clamp* of another
+    cue (" + floor") is not: that object may still move up off the floor."""
+    return source == FLOOR
+
+
 def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, obj_mask: np.ndarray,
                  human_mask: np.ndarray | None, human, centre_z: float, *, on_floor: bool = False,
                  fit_iou: float = 1.0) -> DepthChoice:
@@ -168,7 +176,7 @@ def choose_depth(obj_verts: np.ndarray, obj_faces: np.ndarray, K: np.ndarray, ob
         if kf is not None:
             info["floor_scale"] = round(kf, 4)
             if on_floor and zc is None:
-                k, source = kf, "floor"
+                k, source = kf, FLOOR
             elif k > kf:
                 k, source = kf, f"{source} + floor"
     info["depth_m"] = round(k * centre_z, 4)

@@ -4,9 +4,10 @@ For each candidate rotation R the translation (or the scale) is solved so that t
 mesh's bounding box matches the mask's box: either the metric size ``s`` is known (``--size-m``
 or the category table) and the depth follows, or the depth is known (tied to the human's depth
 when the caption names contact, or read from a depth map) and ``s`` follows.  Candidates are
-scored by silhouette IoU against the mask in a low-resolution crop; the best few are re-scored
-with the image colours when the mesh is coloured (this breaks the front/back flip that a
-silhouette alone cannot see), then refined by local rotation hill-climbing on the same score.
+scored by silhouette IoU against the mask in a low-resolution crop; the best ``top_k`` (32) are
+re-scored with the image colours when the mesh is coloured (this breaks the front/back flip that a
+silhouette alone cannot see), and the best ``N_REFINE`` (12) of those are refined by local rotation
+hill-climbing on the same score.
 
 All arrays numpy: vertices (V, 3) canonical, faces (F, 3), K (3, 3), mask (H, W) bool, image (H, W, 3).
 """
@@ -23,6 +24,9 @@ from stages.object.raster import mask_iou, render_mesh, silhouette
 
 SEARCH_SIZE = 96  # longest side (pixels) of the crop in which candidates are scored
 COLOR_WEIGHT = 0.5
+# finalists hill-climbed (5 until session 14): 512 candidates lie ~20 degrees apart, so the one nearest the true
+# rotation can start 6th-12th and only win after refinement (docs/departures.md, session 14)
+N_REFINE = 12
 
 
 @dataclass
@@ -154,7 +158,7 @@ def score_pose(view: SearchView, verts: np.ndarray, faces: np.ndarray, R, t, s, 
 def search_pose(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, K: np.ndarray, *,
                 size_m: float | None = None, depth_m: float | None = None, image: np.ndarray | None = None,
                 colors: np.ndarray | None = None, n_rotations: int = 512, top_k: int = 32,
-                refine_steps: int = 3, n_refine: int = 5, rotations: np.ndarray | None = None, progress=None,
+                refine_steps: int = 3, n_refine: int = N_REFINE, rotations: np.ndarray | None = None, progress=None,
                 ignore: np.ndarray | None = None) -> PoseEstimate:
     """Best pose of a canonical mesh for an object mask.
 
@@ -162,6 +166,7 @@ def search_pose(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, K: np.nd
     or ``depth_m`` (object-centre depth).  ``colors`` (V, 3) and ``image`` (H, W, 3) switch on
     the colour term for the final candidates.  ``n_rotations`` >= 64 candidates (super-Fibonacci).
     ``ignore`` (H, W) bool: pixels where the object may be hidden (the human mask), left out of the IoU.
+    ``n_refine``: how many of the ``top_k`` finalists (best first) are hill-climbed.
     """
     if n_rotations < 1:
         raise ValueError("n_rotations must be >= 1")

@@ -376,7 +376,7 @@ def preview_image(image, canon, R, t, s, K, mask) -> np.ndarray:
 
 STAGE = Stage(
     name="init-object",
-    version="3",
+    version="4",
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json", "masks/human.png", "human/body.npz"),
     outputs=(MASK_OUT, GAUSSIANS_OUT, POSE_OUT, PREVIEW_OUT),

@@ -411,6 +411,19 @@ def split_contact_relations(relations: list[dict], has_contact: bool) -> tuple[l
     return keep, [r for r in relations if r.get("relation") in CONTACT_RELATIONS]
 
 
+def floor_locked_relations(relations: list[dict], dof: str, depth_source: str | None) -> tuple[list[dict], list[dict]]:
+    """(applied, locked by the floor): with ``dof="depth"`` L_relation moves the object only along its viewing
+    rays; when init-object set the depth from the floor plane (``depth_cues.from_floor``: an object on the
+    floor, no contact) that move lifts it off the floor or sinks it in, so no relation is applied.  The floor
+    comes from the fitted feet, a steadier cue than a fitted arm's pointing ray (held-out point-at s2: the ray
+    pulled the box 13 cm along its rays, 4 cm into the floor; docs/departures.md, session 14)."""
+    from stages.object.depth_cues import from_floor
+
+    if dof == "depth" and from_floor(depth_source):
+        return [], list(relations)
+    return list(relations), []
+
+
 def applied_relations(caption: dict, mode: str) -> list[dict]:
     """The relations L_relation uses: caption.json's ``relations`` or, when it has none, those
     parsed on the fly from ``holistic``/``description`` (rules); [] with ``--relation off``.
@@ -537,6 +550,10 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     if by_contact:
         ctx.log.info("optimize: relation prior: %s left to L_contact (the caption names contact parts)",
                      ", ".join(r["relation"] for r in by_contact))
+    relations, by_floor = floor_locked_relations(relations, p.relation_dof, loaded.object_depth_source)
+    if by_floor:
+        ctx.log.info("optimize: relation prior: %s off: init-object put the object on the floor, and its "
+                     "depth-only term would lift it off or sink it in", ", ".join(r["relation"] for r in by_floor))
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
@@ -610,7 +627,8 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     info = {"steps": p.steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
             "relations": [{k: r.get(k) for k in ("relation", "subject", "weight", "confidence", "inverse")}
                           for r in relations],
-            "relations_left_to_contact": [r["relation"] for r in by_contact], "relation_dof": p.relation_dof,
+            "relations_left_to_contact": [r["relation"] for r in by_contact],
+            "relations_off_on_floor": [r["relation"] for r in by_floor], "relation_dof": p.relation_dof,
             "relation_weight": weights.relation,
             "contact_tau": {"start": p.tau_start, "final": p.tau, "anneal": p.tau_anneal},
             "contact_object_grad": config.contact_object_grad, "collision_object_grad": config.collision_object_grad,
@@ -632,7 +650,7 @@ STAGE = Stage(
     # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf);
     # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad;
     # 15: contact's object side 0.03 after a contact init (was 0.1, shared with collision)
-    version="15",
+    version="16",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,
