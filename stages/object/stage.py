@@ -376,7 +376,7 @@ def preview_image(image, canon, R, t, s, K, mask) -> np.ndarray:
 
 STAGE = Stage(
     name="init-object",
-    version="4",
+    version="4",  # 4: the rotation search hill-climbs its best 12 finalists (was 5; pose_init.N_REFINE)
     inputs=("input.png", "camera.json"),
     optional_inputs=("caption.json", "masks/human.png", "human/body.npz"),
     outputs=(MASK_OUT, GAUSSIANS_OUT, POSE_OUT, PREVIEW_OUT),

@@ -6,7 +6,8 @@ L = w_rgb L_rgb + w_mask L_mask + w_appr L_appr + w_contact L_contact + w_coll L
 (+ w_rel L_relation, the text relation prior: ``--relation auto`` (default) applies it whenever the
 caption has relations, parsed on the fly when caption.json lists none; with contact parts the contact
 relations (holding, sitting on, ...) are left to L_contact and the rest get ``w_relation_contact``;
-``--relation-dof depth`` (default) lets it move the object only along its viewing rays), and writes ``optimize/``: posed ``human.ply``,
+``--relation-dof depth`` (default) lets it move the object only along its viewing rays, so an object init-object put on
+the floor gets no relation), and writes ``optimize/``: posed ``human.ply``,
 ``object.ply``, ``body.npz``, ``object_pose.json``, ``losses.csv``, ``losses.png``,
 ``renders/`` (front before/after, 4 novel views), ``turntable.gif``, ``checkpoint.pt``.
 
@@ -649,7 +650,8 @@ STAGE = Stage(
     # 11: relations measured against init-human's fit; 12: the gaze's dead zone 15 deg (LOOK_TOL_DEG);
     # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf);
     # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad;
-    # 15: contact's object side 0.03 after a contact init (was 0.1, shared with collision)
+    # 15: contact's object side 0.03 after a contact init (was 0.1, shared with collision);
+    # 16: no depth-only relation for an object init-object put on the floor (floor_locked_relations)
     version="16",
     inputs=INPUTS,
     outputs=OUTPUTS,
