@@ -193,8 +193,7 @@ def test_refining_more_finalists_never_scores_below_refining_fewer():
     from stages.object.pose_init import N_REFINE
     from stages.object.primitives import primitive_mesh
 
-    box = primitive_mesh("box", (0.116, 0.106, 0.176))
-    box.vertices = np.asarray(box.vertices) / np.linalg.norm(np.ptp(np.asarray(box.vertices), axis=0))
+    box = primitive_mesh("box", (0.116, 0.106, 0.176))  # canonical: centred, unit diagonal
     v, f = np.asarray(box.vertices), np.asarray(box.faces)
     for seed in (3, 11):
         sc = make_object_scene(seed, size=64, mesh=box, s=0.3)

@@ -551,14 +551,14 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     if by_contact:
         ctx.log.info("optimize: relation prior: %s left to L_contact (the caption names contact parts)",
                      ", ".join(r["relation"] for r in by_contact))
-    relations, by_floor = floor_locked_relations(relations, p.relation_dof, loaded.object_depth_source)
+    source = loaded.object_depth_source
+    relations, by_floor = floor_locked_relations(relations, p.relation_dof, source)
     if by_floor:
         ctx.log.info("optimize: relation prior: %s off: init-object put the object on the floor, and its "
                      "depth-only term would lift it off or sink it in", ", ".join(r["relation"] for r in by_floor))
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
-    source = loaded.object_depth_source
     config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
                          tau_anneal=p.tau_anneal,
                          contact_object_grad=object_grad(p.contact_object_grad, source, CONTACT_OBJECT_GRAD_SAME_BODY),
