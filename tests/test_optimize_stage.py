@@ -58,6 +58,7 @@ def _run(ws, tmp_path, **kw):
 
 
 def test_stage_writes_every_output(ws, tmp_path):
+    from stages.core.body import load_body_model
     from stages.core.body.params import BodyParams
     from stages.core.ply import read_ply
     from stages.object.pose import load_object_pose
@@ -71,7 +72,13 @@ def test_stage_writes_every_output(ws, tmp_path):
     R, t, s = load_object_pose(out / "optimize/object_pose.json")
     assert s > 0
     assert len(read_ply(out / "optimize/human.ply")) == 1200 and len(read_ply(out / "optimize/object.ply")) == 300
-    BodyParams.load(out / "optimize/body.npz")
+    saved, fit = BodyParams.load(out / "optimize/body.npz"), BodyParams.load(ws / "human/body.npz")
+    # the caption's right hand: its arm's bones are their own group, and the saved body has their moved rows
+    info = json.loads((out / "optimize/info.json").read_text())
+    assert "upperarm01.R" in info["contact_limbs"] and info["learning_rates"]["lr_contact_limbs"] == 3e-3
+    body = load_body_model(fit.model)
+    limb = [body.bone_names.index(n) for n in info["contact_limbs"]]
+    assert not torch.equal(saved.pose[limb], fit.pose[limb])
     rows = (out / "optimize/losses.csv").read_text().splitlines()
     assert len(rows) == 4 and rows[0].startswith("step,rgb,mask,appr,contact,collision")
     assert not (ws / ".tehor-resume/optimize.pt").exists()

@@ -228,8 +228,8 @@ def test_frozen_groups_cache_matches_uncached_forward_and_object_gradients(tiny_
     """lr 0 freezes a group: the cached (no-grad) human equals the live one, object-pose gradients agree."""
     ws, _ = tiny_ws
     live = _loop(ws)
-    frozen = _loop(ws, lr_human_pose=0.0, lr_gaussians=0.0)
-    assert frozen.scene.frozen == {"human_pose", "gaussians"}
+    frozen = _loop(ws, lr_human_pose=0.0, lr_contact_limbs=0.0, lr_gaussians=0.0)
+    assert frozen.scene.frozen == {"human_pose", "contact_limbs", "gaussians"}
     grads = []
     for loop in (live, frozen):
         for _ in range(2):  # the second call reads the cache
@@ -240,6 +240,61 @@ def test_frozen_groups_cache_matches_uncached_forward_and_object_gradients(tiny_
     assert not frozen.scene.params.pose.requires_grad and frozen.scene.human.rgb.grad is None
     for a, b in zip(grads[0], grads[1], strict=True):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+
+
+def test_limb_bones_are_the_limbs_that_carry_the_contact_parts(tiny_ws):
+    """BodyModel.limb_bones: a hand gives its arm from the clavicle to the forearm, not the wrist or the
+    fingers, and nothing of the trunk or the other side; a foot its leg; a thigh its hip bone; the hips none."""
+    ws, _ = tiny_ws
+    body = _loop(ws).scene.body
+    names = lambda parts: {body.bone_names[b] for b in body.limb_bones(parts)}  # noqa: E731
+    right = names(["right hand"])
+    assert {"clavicle.R", "upperarm01.R", "lowerarm01.R"} <= right
+    assert all(n.endswith(".R") for n in right) and not any(n.startswith(("wrist", "finger", "metacarpal")) for n in right)
+    assert names(["left hand", "right hand"]) == right | names(["left hand"])
+    assert {"upperleg01.L", "lowerleg01.L"} <= names(["left foot"]) and "foot.L" not in names(["left foot"])
+    assert names(["left thigh"]) == {"pelvis.L"}
+    assert names(["hips"]) == set() and names([]) == set()
+
+
+def test_contact_limbs_split_is_a_reparameterization(tiny_ws):
+    """Scene(limb_bones=...) poses the same body as the unsplit scene, and the gradient that reaches
+    limb_pose is the one the unsplit scene's params.pose rows get (the other rows' gradients unchanged)."""
+    from stages.optimize.scene import Scene
+
+    ws, _ = tiny_ws
+    split = _loop(ws).scene
+    bones = split.limb_bones
+    assert len(bones) > 0 and split.groups()["contact_limbs"] == [split.limb_pose]
+    ref = Scene(split.body, split.params, split.human, split.object, split.pose.R().detach(), split.pose.world_t().detach(),
+                float(split.pose.s()))
+    assert len(ref.limb_bones) == 0 and ref.body_params() is ref.params
+    w = torch.randn(len(split.human), 3, generator=torch.Generator().manual_seed(0))
+    grads = []
+    for sc in (split, ref):
+        fwd = sc.forward()
+        (fwd.human.means * w).sum().backward()
+        grads.append((fwd.human.means.detach(), fwd.body.vertices.detach(), sc.params.pose.grad.clone()))
+    torch.testing.assert_close(grads[0][0], grads[1][0])
+    torch.testing.assert_close(grads[0][1], grads[1][1])
+    torch.testing.assert_close(split.limb_pose.grad, grads[1][2][bones])
+    assert grads[1][2][bones].abs().sum() > 0 and grads[0][2][bones].abs().sum() == 0
+    rest = torch.ones(split.body.n_bones, dtype=torch.bool)
+    rest[bones] = False
+    torch.testing.assert_close(grads[0][2][rest], grads[1][2][rest])
+
+
+def test_lr_contact_limbs_moves_only_the_contacting_limbs(tiny_ws):
+    """With the rest of the body frozen (lr_human_pose 0), a few steps change only the limb rows of the
+    saved pose (Scene.body_params)."""
+    ws, _ = tiny_ws
+    loop = _loop(ws, lr_human_pose=0.0, lr_contact_limbs=1e-2, lr_gaussians=0.0, steps=3)
+    before = loop.scene.body_params().detach().clone()
+    loop.run()
+    after = loop.scene.body_params().detach()
+    moved = (after.pose - before.pose).abs().sum(1) > 0
+    assert moved.any() and set(torch.nonzero(moved).flatten().tolist()) <= set(loop.scene.limb_bones.tolist())
+    assert torch.equal(after.global_orient, before.global_orient) and torch.equal(after.shape, before.shape)
 
 
 def test_object_depth_has_its_own_rate(tiny_ws):

@@ -30,7 +30,7 @@ from stages.optimize.losses import TERMS, LossWeights, contact_loss, recon_mask,
 from stages.optimize.scene import GROUPS, Scene, SceneForward
 from stages.optimize.views import sample_view
 
-CHECKPOINT_VERSION = 3  # 2: object pose has log_depth; 3: log_depth in its own group (object_depth)
+CHECKPOINT_VERSION = 4  # 2: object pose has log_depth; 3: log_depth in its own group (object_depth); 4: contact_limbs
 # Extra loss terms (tests, the relation prior): fn(loop, fwd, step) -> scalar tensor, or
 # (scalar tensor, {column: float}) whose floats are logged in the step's row (losses.csv), by name.
 ExtraTerm = Callable[["Optimization", SceneForward, int], torch.Tensor]
@@ -54,6 +54,7 @@ class OptimConfig:
     # size, not at Adam's full rate (docs/departures.md "Object depth: its own Adam group")
     object_depth_eps: float = 3e-3
     lr_human_pose: float = 1e-4
+    lr_contact_limbs: float = 1e-4  # Scene.limb_pose (group contact_limbs): the contacting limbs' bones
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1
     weights: LossWeights = field(default_factory=LossWeights)
@@ -91,7 +92,8 @@ class OptimConfig:
 
     def base_lrs(self) -> dict[str, float]:
         return {"object_pose": self.lr_object_pose, "object_depth": self.lr_object_depth,
-                "human_pose": self.lr_human_pose, "gaussians": self.lr_gaussians}
+                "human_pose": self.lr_human_pose, "contact_limbs": self.lr_contact_limbs,
+                "gaussians": self.lr_gaussians}
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -178,7 +180,7 @@ class Optimization:
                                                  generator=torch.Generator().manual_seed(int(config.seed)))
         self.human_sdf_builder: DeformingSDF | None = None
         if config.weights.collision > 0:
-            rest = scene.body.forward(scene.params.detach()).vertices.detach()
+            rest = scene.body.forward(scene.body_params().detach()).vertices.detach()
             self.human_sdf_builder = DeformingSDF(rest, scene.body.faces, resolution=config.sdf_resolution,
                                                   generator=torch.Generator().manual_seed(int(config.seed) + 1))
         self.human_sdf: VoxelSDF | None = None

@@ -8,6 +8,9 @@ Parameter groups (Adam, each with its own learning rate):
   cannot see: only the 3D terms (contact, collision, relation prior) move it, at its own rate.
 * ``human_pose``: body pose θ (per-bone axis-angle), global orientation, translation, shape β
   (Anny phenotypes, clamped to the model's bounds after each step).
+* ``contact_limbs``: the rows of θ of the contacting limbs' bones (``BodyModel.limb_bones`` of the caption's
+  contact parts: a hand's arm from the clavicle, a thigh's hip joint), split off ``human_pose`` so L_contact
+  can move them at their own rate; empty without contact parts.  :meth:`Scene.body_params` merges them back.
 * ``gaussians``: human (canonical offsets, rotations, log-scales, opacity logits, colours) and
   object (canonical means, rotations, log-scales, opacity logits, colours) attributes.
 """
@@ -24,7 +27,7 @@ from stages.core.body.params import BodyOutput, BodyParams
 from stages.core.gaussians import Gaussians, similarity_transform
 from stages.optimize.pose import ObjectPose, depth_gate, pose_points
 
-GROUPS = ("object_pose", "object_depth", "human_pose", "gaussians")
+GROUPS = ("object_pose", "object_depth", "human_pose", "contact_limbs", "gaussians")
 HUMAN_ATTRS = ("offsets", "quats", "log_scales", "opacity_logits", "rgb")
 OBJECT_ATTRS = ("means", "quats", "log_scales", "opacity_logits", "rgb")
 
@@ -64,9 +67,14 @@ class Scene:
     """Leaf tensors for everything the optimizer changes, and the function from them to world Gaussians."""
 
     def __init__(self, body: BodyModel, params: BodyParams, human: HumanGaussians, object_canonical: Gaussians,
-                 R, t, s, object_vertices: torch.Tensor | None = None, object_faces: torch.Tensor | None = None):
+                 R, t, s, object_vertices: torch.Tensor | None = None, object_faces: torch.Tensor | None = None,
+                 limb_bones: list[int] | None = None):
         self.body = body
         self.params = params.clone().requires_grad_(True)
+        # (L,) bone ids whose pose rows live in ``limb_pose`` (L, 3) (group contact_limbs); their rows of
+        # ``params.pose`` are unused (no gradient reaches them)
+        self.limb_bones = torch.as_tensor(sorted(limb_bones or []), dtype=torch.long)
+        self.limb_pose = self.params.pose.detach()[self.limb_bones].clone().requires_grad_(True)
         self.human = human
         for k in HUMAN_ATTRS:
             setattr(human, k, getattr(human, k).detach().clone().float().requires_grad_(True))
@@ -94,6 +102,7 @@ class Scene:
             "object_pose": [self.pose.rot6d, self.pose.t, self.pose.log_s],
             "object_depth": [self.pose.log_depth],
             "human_pose": [p.pose, p.global_orient, p.transl, p.shape],
+            "contact_limbs": [self.limb_pose],
             "gaussians": [getattr(self.human, k) for k in HUMAN_ATTRS] + [getattr(self.object, k) for k in OBJECT_ATTRS],
         }
 
@@ -101,6 +110,7 @@ class Scene:
         """Every leaf by a stable name (checkpoints, snapshots)."""
         out = {f"pose.{k}": v for k, v in self.pose.tensors().items()}
         out.update({f"body.{k}": v for k, v in self.params.tensors().items()})
+        out["body.limb_pose"] = self.limb_pose
         out.update({f"human.{k}": getattr(self.human, k) for k in HUMAN_ATTRS})
         out.update({f"object.{k}": getattr(self.object, k) for k in OBJECT_ATTRS})
         return out
@@ -126,21 +136,34 @@ class Scene:
             self.params.shape.clamp_(bounds[0], bounds[1])
 
     # ---- evaluation -------------------------------------------------------------------
+    def body_params(self) -> BodyParams:
+        """The body parameters the scene poses: ``params`` with the limb rows from ``limb_pose``
+        (differentiable w.r.t. both; ``params`` itself when there are no limb bones)."""
+        if len(self.limb_bones) == 0:
+            return self.params
+        p = self.params
+        pose = p.pose.index_put((self.limb_bones,), self.limb_pose)
+        return BodyParams(p.model, pose, p.shape, p.global_orient, p.transl, extra=p.extra)
+
+    def _body_frozen(self) -> bool:
+        return "human_pose" in self.frozen and ("contact_limbs" in self.frozen or len(self.limb_bones) == 0)
+
     def forward(self) -> SceneForward:
-        if "human_pose" in self.frozen:
+        params = self.body_params()
+        if self._body_frozen():
             if "body" not in self._cache:
                 with torch.no_grad():
-                    self._cache["body"] = self.body.forward(self.params)
+                    self._cache["body"] = self.body.forward(params)
             out = self._cache["body"]
         else:
-            out = self.body.forward(self.params)
-        if "human_pose" in self.frozen and "gaussians" in self.frozen:
+            out = self.body.forward(params)
+        if self._body_frozen() and "gaussians" in self.frozen:
             if "human" not in self._cache:
                 with torch.no_grad():
-                    self._cache["human"] = self.human.posed(self.params, out)
+                    self._cache["human"] = self.human.posed(params, out)
             human = self._cache["human"]
         else:
-            human = self.human.posed(self.params, out)
+            human = self.human.posed(params, out)
         R, t, s = self.pose.R(), self.pose.world_t(), self.pose.s()
         k = self.pose.log_depth.detach().exp()
         image_object = similarity_transform(self.object, R, self.pose.base_t() * k, self.pose.log_s.exp() * k)

@@ -66,7 +66,8 @@ OUTPUTS = ("optimize/human.ply", "optimize/object.ply", "optimize/body.npz", "op
 MESH_CANDIDATES = ("object/mesh.obj", "object/mesh.glb")
 RESUME_FILE = ".tehor-resume/optimize.pt"
 # the paper optimizes the object's whole pose at 1e-2; log_depth (our depth channel) moves at that rate too
-PAPER_LRS = {"lr_object_pose": 1e-2, "lr_object_depth": 1e-2, "lr_human_pose": 1e-4, "lr_gaussians": 1e-4}
+PAPER_LRS = {"lr_object_pose": 1e-2, "lr_object_depth": 1e-2, "lr_human_pose": 1e-4, "lr_contact_limbs": 1e-4,
+             "lr_gaussians": 1e-4}
 NOVEL_AZIMUTHS = (90.0, 180.0, 270.0)
 # params that may differ between an interrupted run and its --resume
 RESUME_FREE = ("steps", "resume", "checkpoint_every")
@@ -85,6 +86,11 @@ class OptimizeParams:
     # 3e-3) keeps such weak pulls proportional (docs/departures.md "Object depth: its own Adam group")
     lr_object_depth: float = 1e-2
     lr_human_pose: float = 1e-4  # the paper's (was 1e-3 until session 9: docs/departures.md)
+    # the pose of the bones that move the caption's contact parts (BodyModel.limb_bones: a hand's arm from
+    # the clavicle, a thigh's hip joint): the keypoint fit leaves such limbs 5-8 cm off along the viewing
+    # rays, which the image cannot see and L_contact can fix; the rest of the body keeps lr_human_pose
+    # (the paper has one rate: --paper-lrs sets this to 1e-4; docs/departures.md, session 15)
+    lr_contact_limbs: float = 3e-3
     lr_gaussians: float = 1e-4
     lr_decay: float = 0.1  # final / initial learning rate (exponential decay)
     paper_lrs: bool = False
@@ -182,7 +188,7 @@ def _validate(p: OptimizeParams) -> None:
         raise UsageError(f"optimize --guidance {p.backend}: choose auto, none, sds or clip")
     if p.steps < 1:
         raise UsageError(f"optimize --steps {p.steps}: must be >= 1")
-    for name in ("lr_object_pose", "lr_object_depth", "lr_human_pose", "lr_gaussians"):
+    for name in PAPER_LRS:
         if not getattr(p, name) >= 0:
             raise UsageError(f"optimize --{name.replace('_', '-')} {getattr(p, name)}: must be >= 0")
     if not 0 < p.lr_decay <= 1:
@@ -219,7 +225,7 @@ def _validate(p: OptimizeParams) -> None:
 
 
 def effective_lrs(p: OptimizeParams, contact: bool = True) -> dict[str, float]:
-    """The four group lrs: the paper's with ``--paper-lrs``, else the params (the object pose rate is
+    """The group lrs: the paper's with ``--paper-lrs``, else the params (the object pose rate is
     ``lr_object_pose_noncontact`` for captions without contact parts, when set)."""
     if p.paper_lrs:
         return dict(PAPER_LRS)
@@ -342,10 +348,11 @@ def load_inputs(ctx: StageContext, p: OptimizeParams, resolution: int) -> Loaded
     else:
         ctx.log.warning("optimize: no object/mesh.obj|glb — collision uses the object's Gaussian centres only")
         bounds = (obj.means.min(0).values, obj.means.max(0).values)
-    scene = Scene(body, params, human, obj, R, t, s, verts, faces)
     contact = caption.get("contact") or []
     if not isinstance(contact, list):
         raise UsageError(f"{ctx.ws / 'caption.json'}: 'contact' must be a list of body parts; rerun `tehor caption`")
+    scene = Scene(body, params, human, obj, R, t, s, verts, faces,
+                  limb_bones=body.limb_bones([str(c) for c in contact]))
     novel = max(W, H)
     f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
     targets = Targets(image=f(_resize(image, W, H)), human_mask=f(_resize(hm.astype(np.float32), W, H)),
@@ -505,7 +512,7 @@ def write_outputs(ctx: StageContext, loop: Optimization, before_rgb: torch.Tenso
         fwd = loop.scene.forward()
         write_ply(ctx.output("optimize/human.ply"), fwd.human.detach())
         write_ply(ctx.output("optimize/object.ply"), fwd.object.detach())
-        loop.scene.params.detach().save(ctx.output("optimize/body.npz"))
+        loop.scene.body_params().detach().save(ctx.output("optimize/body.npz"))
         R, t, s = loop.scene.pose.numpy()
         save_object_pose(ctx.output("optimize/object_pose.json"), R, t, s, source="tehor optimize")
         front = loop._render_front(fwd)
@@ -571,7 +578,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
         init_body = None
         if p.relation_dof == "depth":  # the body init-human fitted (before any resume), see relation_term
             with torch.no_grad():
-                init_body = loaded.scene.body.forward(loaded.scene.params)
+                init_body = loaded.scene.body.forward(loaded.scene.body_params())
         extra["relation"] = relation_term(relations, loaded.canon_bounds, p.relation_dof, p.relation_depth_prior,
                                           body_out=init_body)
         ctx.log.info("optimize: relation prior (--relation %s, weight %g): %s", p.relation, weights.relation,
@@ -579,6 +586,11 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     elif p.relation != "off":
         ctx.log.info("optimize: the caption has no relations; L_relation is 0")
     loop = Optimization(loaded.scene, loaded.targets, config, guidance, extra_terms=extra, log=ctx.log)
+    limb_names = [loaded.scene.body.bone_names[b] for b in loaded.scene.limb_bones.tolist()]
+    if limb_names:
+        ctx.log.info("optimize: the contacting limbs' %d bones (%s) move at lr %g, the rest of the body at %g",
+                     len(limb_names), ", ".join(sorted(loaded.targets.contact_parts)), lrs["lr_contact_limbs"],
+                     lrs["lr_human_pose"])
 
     params_record = {f.name: getattr(p, f.name) for f in fields(p)}
     params_record["backend"] = backend
@@ -635,6 +647,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
             "contact_object_grad": config.contact_object_grad, "collision_object_grad": config.collision_object_grad,
             "object_depth_source": loaded.object_depth_source,
             "learning_rates": lrs, "lr_preset": "paper" if p.paper_lrs else "tehor-default",
+            "contact_limbs": limb_names,
             "final": {k: round(v, 6) for k, v in last.items() if k in ("total", "rgb", "mask", "appr", "contact",
                                                                         "collision", "relation")},
             "rollbacks": [e for e in loop.events if e["event"] == "rollback"], "seconds": round(seconds, 2),
@@ -651,8 +664,9 @@ STAGE = Stage(
     # 13: the collision SDF's far "inside" signs checked by the winding number (stages.core.geometry.sdf);
     # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad;
     # 15: contact's object side 0.03 after a contact init (was 0.1, shared with collision);
-    # 16: no depth-only relation for an object init-object put on the floor (floor_locked_relations)
-    version="16",
+    # 16: no depth-only relation for an object init-object put on the floor (floor_locked_relations);
+    # 17: the contacting limbs' bones in their own group (contact_limbs, lr_contact_limbs 3e-3)
+    version="17",
     inputs=INPUTS,
     outputs=OUTPUTS,
     params=OptimizeParams,

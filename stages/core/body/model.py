@@ -223,6 +223,28 @@ class BodyModel:
         ids = [self._part_sets[n] for n in names]
         return torch.unique(torch.cat(ids))
 
+    def limb_bones(self, parts: list[str]) -> list[int]:
+        """Bone ids (ascending) of the limbs that carry ``parts``: the ancestors of the bones dominating the
+        parts' vertices, less those bones themselves, the bones below them and the trunk (the bones of the head's
+        vertices and their ancestors).  A hand gives its arm from the clavicle to the elbow, not the wrist or the fingers
+        (turning those re-shapes the hand around the object); a foot its leg; a thigh its hip bone; parts
+        the trunk carries (the hips, a shoulder) none."""
+        dominant = self.skin_indices.gather(1, self.skin_weights.argmax(1, keepdim=True))[:, 0]
+
+        def with_ancestors(bones: set[int]) -> set[int]:
+            out: set[int] = set()
+            for b in bones:
+                while b >= 0 and b not in out:
+                    out.add(b)
+                    b = self.bone_parents[b]
+            return out
+
+        own = {b for p in parts for b in torch.unique(dominant[self.part_vertices(p)]).tolist()}
+        trunk = with_ancestors(set(torch.unique(dominant[self.part_vertices("head")]).tolist()))
+        # a bone inside the part (below one of its bones, e.g. a toe joint without vertices) carries nothing
+        inside = {b for b in with_ancestors(own) if with_ancestors({self.bone_parents[b]}) & own} if own else set()
+        return sorted(with_ancestors(own) - own - trunk - inside)
+
     def parts_mask(self, parts: list[str]) -> torch.Tensor:
         """(V,) bool: vertices in any of ``parts``."""
         mask = torch.zeros(self.n_vertices, dtype=torch.bool)
