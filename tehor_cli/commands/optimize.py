@@ -24,9 +24,12 @@ def register(app: typer.Typer) -> None:
         lr_object_depth: float = typer.Option(1e-2, "--lr-object-depth",
                                               help="Adam lr of the object's depth along its viewing rays (log scale)"),
         lr_human_pose: float = typer.Option(1e-4, "--lr-human-pose", help="Adam lr of body pose/shape/orient/transl"),
+        lr_contact_limbs: float = typer.Option(3e-3, "--lr-contact-limbs",
+                                               help="Adam lr of the joints of the limbs that carry the caption's contact "
+                                               "parts (a hand: clavicle to elbow); 0 holds them"),
         lr_gaussians: float = typer.Option(1e-4, "--lr-gaussians", help="Adam lr of the Gaussian attributes"),
         lr_decay: float = typer.Option(0.1, "--lr-decay", help="final/initial lr ratio of the exponential decay"),
-        paper_lrs: bool = typer.Option(False, "--paper-lrs", help="use the paper's lrs (1e-2, 1e-4, 1e-4; object depth 1e-2)"),
+        paper_lrs: bool = typer.Option(False, "--paper-lrs", help="use the paper's lrs (1e-2, 1e-4, 1e-4; object depth 1e-2; contact limbs 1e-4)"),
         w_rgb: float = typer.Option(1.0, "--w-rgb", help="weight of the front-view RGB MSE"),
         w_mask: float = typer.Option(1.0, "--w-mask", help="weight of the silhouette MSE"),
         w_appr: float = typer.Option(1.0, "--w-appr", help="weight of L_appr (SDS / CLIP)"),
@@ -81,7 +84,7 @@ def register(app: typer.Typer) -> None:
         params = OptimizeParams(
             backend=guidance, sd_model=sd_model, clip_model=None if clip is None else str(clip), steps=steps,
             lr_object_pose=lr_object_pose, lr_object_depth=lr_object_depth, lr_human_pose=lr_human_pose,
-            lr_gaussians=lr_gaussians, lr_decay=lr_decay,
+            lr_contact_limbs=lr_contact_limbs, lr_gaussians=lr_gaussians, lr_decay=lr_decay,
             paper_lrs=paper_lrs, w_rgb=w_rgb, w_mask=w_mask, w_appr=w_appr, w_contact=w_contact,
             w_collision=w_collision, w_relation=w_relation, relation=relation, relation_dof=relation_dof, relation_depth_prior=relation_depth_prior,
             w_relation_contact=w_relation_contact, lr_object_pose_noncontact=lr_object_pose_noncontact, tau=tau,
