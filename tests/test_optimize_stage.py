@@ -308,3 +308,13 @@ def test_seat_relations_get_the_object_points(ws):
     assert float(value) == pytest.approx(float(expected), rel=1e-5, abs=1e-9) and float(value) > 0
     value.backward()
     assert loop.scene.pose.log_depth.grad.abs() > 0
+
+
+def test_steps_default_to_80_without_guidance_and_200_with_it():
+    """Without L_appr longer runs drift from the init (docs/departures.md, sessions 12 and 15), so --steps
+    defaults to 80 for guidance none and to the paper's N = 200 for sds / clip; a given --steps wins."""
+    from stages.optimize.stage import OptimizeParams, resolved_steps
+
+    assert resolved_steps(OptimizeParams(), "none") == 80
+    assert resolved_steps(OptimizeParams(), "sds") == 200 and resolved_steps(OptimizeParams(), "clip") == 200
+    assert resolved_steps(OptimizeParams(steps=7), "none") == 7 and resolved_steps(OptimizeParams(steps=7), "sds") == 7

@@ -69,6 +69,7 @@ RESUME_FILE = ".tehor-resume/optimize.pt"
 PAPER_LRS = {"lr_object_pose": 1e-2, "lr_object_depth": 1e-2, "lr_human_pose": 1e-4, "lr_contact_limbs": 1e-4,
              "lr_gaussians": 1e-4}
 NOVEL_AZIMUTHS = (90.0, 180.0, 270.0)
+STEPS_GUIDED, STEPS_UNGUIDED = 200, 80  # optimize steps when --steps is not given (OptimizeParams.steps)
 # params that may differ between an interrupted run and its --resume
 RESUME_FREE = ("steps", "resume", "checkpoint_every")
 
@@ -78,7 +79,9 @@ class OptimizeParams:
     backend: str = "auto"  # guidance: auto | none | sds | clip
     sd_model: str | None = None
     clip_model: str | None = None
-    steps: int = 200
+    # None: STEPS_GUIDED (200, the paper's N) with text guidance, STEPS_UNGUIDED (80) without: without L_appr
+    # longer runs drift from the init (docs/departures.md, sessions 12 and 15)
+    steps: int | None = None
     lr_object_pose: float = 1e-2
     # ObjectPose.log_depth (scale about the camera, invisible to the image): only contact, collision and
     # the relation prior move it.  Plain Adam turns contact's weak gradients (~1e-3) into full-rate steps
@@ -179,6 +182,13 @@ def resolve_backend(p: OptimizeParams, ws: Path) -> str:
     return "clip" if p.clip_model else "none"
 
 
+def resolved_steps(p: OptimizeParams, backend: str) -> int:
+    """``--steps``, else STEPS_UNGUIDED (80) for guidance ``none`` and STEPS_GUIDED (200, the paper's N) otherwise."""
+    if p.steps is not None:
+        return int(p.steps)
+    return STEPS_UNGUIDED if backend == "none" else STEPS_GUIDED
+
+
 def dynamic_inputs(p: OptimizeParams, ws: Path) -> list[str]:
     return [m for m in MESH_CANDIDATES if (Path(ws) / m).is_file()][:1]
 
@@ -186,7 +196,7 @@ def dynamic_inputs(p: OptimizeParams, ws: Path) -> list[str]:
 def _validate(p: OptimizeParams) -> None:
     if p.backend not in ("auto", "none", "sds", "clip"):
         raise UsageError(f"optimize --guidance {p.backend}: choose auto, none, sds or clip")
-    if p.steps < 1:
+    if p.steps is not None and p.steps < 1:
         raise UsageError(f"optimize --steps {p.steps}: must be >= 1")
     for name in PAPER_LRS:
         if not getattr(p, name) >= 0:
@@ -535,6 +545,7 @@ def write_outputs(ctx: StageContext, loop: Optimization, before_rgb: torch.Tenso
 def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     _validate(p)
     backend = resolve_backend(p, ctx.ws)
+    steps = resolved_steps(p, backend)
     device = ctx.device if ctx.device in ("cpu", "cuda") else "cpu"
     if device == "cuda" and not torch.cuda.is_available():
         raise BackendUnavailable("optimize --device cuda: no CUDA device is available", hint="use --device cpu")
@@ -566,7 +577,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     weights = LossWeights(rgb=p.w_rgb, mask=p.w_mask, appr=p.w_appr if backend != "none" else 0.0,
                           contact=p.w_contact, collision=p.w_collision,
                           relation=relation_weight(p, relations, has_contact))
-    config = OptimConfig(steps=p.steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
+    config = OptimConfig(steps=steps, lr_decay=p.lr_decay, weights=weights, tau=p.tau, tau_start=p.tau_start,
                          tau_anneal=p.tau_anneal,
                          contact_object_grad=object_grad(p.contact_object_grad, source, CONTACT_OBJECT_GRAD_SAME_BODY),
                          collision_object_grad=object_grad(p.collision_object_grad, source, COLLISION_OBJECT_GRAD_SAME_BODY),
@@ -614,7 +625,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
         _atomic_save({**ck, "params": params_record}, ctx.ws / RESUME_FILE)
 
     t0 = time.perf_counter()
-    with ctx.task("optimize", total=p.steps) as task:
+    with ctx.task("optimize", total=steps) as task:
         if resumed_from:
             task.advance(resumed_from)
 
@@ -637,7 +648,7 @@ def run(ctx: StageContext, p: OptimizeParams) -> StageResult:
     last = loop.history[-1] if loop.history else {}
     if not all(math.isfinite(v) for v in last.values()):
         raise StageFailed("optimize: the last step is not finite; see optimize/losses.csv")
-    info = {"steps": p.steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
+    info = {"steps": steps, "resumed_from": resumed_from, "guidance": backend, "note": note,
             "relations": [{k: r.get(k) for k in ("relation", "subject", "weight", "confidence", "inverse")}
                           for r in relations],
             "relations_left_to_contact": [r["relation"] for r in by_contact],
@@ -665,7 +676,8 @@ STAGE = Stage(
     # 14: the object's t_z held (log_depth alone moves the depth), collision_object_grad;
     # 15: contact's object side 0.03 after a contact init (was 0.1, shared with collision);
     # 16: no depth-only relation for an object init-object put on the floor (floor_locked_relations);
-    # 17: the contacting limbs' bones in their own group (contact_limbs, lr_contact_limbs 3e-3)
+    # 17: the limbs that carry the contact parts in their own group (contact_limbs, lr_contact_limbs 3e-3);
+    # --steps defaults to 80 without text guidance (200 with it)
     version="17",
     inputs=INPUTS,
     outputs=OUTPUTS,

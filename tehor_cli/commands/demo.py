@@ -73,8 +73,8 @@ def _gt_files(gt_dir: Path) -> tuple[Path, ...]:
     return gt_files(gt_dir)
 
 
-# The demo runs every stage with its defaults (paper: N = 200 optimize steps): 77 s in all at 512² on
-# this 2-core machine when it is otherwise idle (hold-right-hand); --steps overrides the optimize steps.
+# The demo runs every stage with its defaults (optimize: 80 steps without text guidance, the paper's N = 200
+# with it); --steps overrides the optimize steps.
 DEMO_DEFAULTS: dict[str, dict[str, Any]] = {"optimize": {}}
 
 # A cheaper setting of every stage for smoke runs (the end-to-end test, `tehor demo --quick`).
@@ -171,7 +171,7 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Option(Path("demo_out"), "--out", help="folder for the scene and the workspace"),
         seed: int = typer.Option(0, "--seed", help="scene seed"),
         size: int = typer.Option(512, "--size", help="image size (pixels, square)"),
-        steps: int = typer.Option(None, "--steps", help="optimize steps (default: the stage's, 200)"),
+        steps: int = typer.Option(None, "--steps", help="optimize steps (default: the stage's, 80 without text guidance)"),
         quick: bool = typer.Option(False, "--quick", help="cheap settings of every stage (a smoke run, not a result)"),
         gt_body: bool = typer.Option(False, "--gt-body", help="init-human imports the scene's ground-truth body "
                                                                "instead of fitting it (the oracle-body run)"),

@@ -19,7 +19,8 @@ def register(app: typer.Typer) -> None:
         sd_model: str = typer.Option(None, "--sd-model", help="Stable Diffusion folder (diffusers layout) or cached hub id "
                                      "(default stabilityai/stable-diffusion-2-1-base when cached)"),
         clip_model: Path = typer.Option(None, "--clip-model", help="CLIP model folder for --guidance clip"),
-        steps: int = typer.Option(200, "--steps", help="optimization steps N"),
+        steps: int = typer.Option(None, "--steps", help="optimization steps N (default: 200, the paper's, with text "
+                                  "guidance; 80 without it)"),
         lr_object_pose: float = typer.Option(1e-2, "--lr-object-pose", help="Adam lr of the object R, t, s"),
         lr_object_depth: float = typer.Option(1e-2, "--lr-object-depth",
                                               help="Adam lr of the object's depth along its viewing rays (log scale)"),
