@@ -8,8 +8,8 @@ Parameter groups (Adam, each with its own learning rate):
   cannot see: only the 3D terms (contact, collision, relation prior) move it, at its own rate.
 * ``human_pose``: body pose θ (per-bone axis-angle), global orientation, translation, shape β
   (Anny phenotypes, clamped to the model's bounds after each step).
-* ``contact_limbs``: the rows of θ of the contacting limbs' bones (``BodyModel.limb_bones`` of the caption's
-  contact parts: a hand's arm from the clavicle, a thigh's hip joint), split off ``human_pose`` so L_contact
+* ``contact_limbs``: the rows of θ of the limbs that carry the caption's contact parts (``BodyModel.limb_bones``:
+  a hand's arm from the clavicle to the elbow, a foot's leg), split off ``human_pose`` so L_contact
   can move them at their own rate; empty without contact parts.  :meth:`Scene.body_params` merges them back.
 * ``gaussians``: human (canonical offsets, rotations, log-scales, opacity logits, colours) and
   object (canonical means, rotations, log-scales, opacity logits, colours) attributes.

@@ -89,9 +89,10 @@ class OptimizeParams:
     # 3e-3) keeps such weak pulls proportional (docs/departures.md "Object depth: its own Adam group")
     lr_object_depth: float = 1e-2
     lr_human_pose: float = 1e-4  # the paper's (was 1e-3 until session 9: docs/departures.md)
-    # the pose of the bones that move the caption's contact parts (BodyModel.limb_bones: a hand's arm from
-    # the clavicle, a thigh's hip joint): the keypoint fit leaves such limbs 5-8 cm off along the viewing
-    # rays, which the image cannot see and L_contact can fix; the rest of the body keeps lr_human_pose
+    # the pose of the limbs that carry the caption's contact parts (BodyModel.limb_bones: a hand's arm from
+    # the clavicle to the elbow, a foot's leg; the hips and a shoulder none): the keypoint fit leaves such limbs
+    # 4-8 cm off along the viewing rays, which the image cannot see and L_contact can fix; the rest of the body
+    # keeps lr_human_pose
     # (the paper has one rate: --paper-lrs sets this to 1e-4; docs/departures.md, session 15)
     lr_contact_limbs: float = 3e-3
     lr_gaussians: float = 1e-4
