@@ -243,7 +243,7 @@ def test_frozen_groups_cache_matches_uncached_forward_and_object_gradients(tiny_
 
 
 def test_limb_bones_are_the_limbs_that_carry_the_contact_parts(tiny_ws):
-    """BodyModel.limb_bones: a hand gives its arm from the clavicle to the forearm, not the wrist or the
+    """BodyModel.limb_bones: a hand gives its arm from the clavicle to the elbow, not the wrist or the
     fingers, and nothing of the trunk or the other side; a foot its leg; a thigh its hip bone; the hips none."""
     ws, _ = tiny_ws
     body = _loop(ws).scene.body

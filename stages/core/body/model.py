@@ -241,9 +241,10 @@ class BodyModel:
 
         own = {b for p in parts for b in torch.unique(dominant[self.part_vertices(p)]).tolist()}
         trunk = with_ancestors(set(torch.unique(dominant[self.part_vertices("head")]).tolist()))
-        # a bone inside the part (below one of its bones, e.g. a toe joint without vertices) carries nothing
-        inside = {b for b in with_ancestors(own) if with_ancestors({self.bone_parents[b]}) & own} if own else set()
-        return sorted(with_ancestors(own) - own - trunk - inside)
+        # the carriers are the ancestors of the parts' top bones (those with no part bone above them); a bone
+        # below a part bone (a toe joint without vertices of its own) is inside the part and carries nothing
+        tops = {b for b in own if not with_ancestors({self.bone_parents[b]}) & own}
+        return sorted(with_ancestors({self.bone_parents[b] for b in tops}) - trunk)
 
     def parts_mask(self, parts: list[str]) -> torch.Tensor:
         """(V,) bool: vertices in any of ``parts``."""
